@@ -66,7 +66,10 @@ class GuideDatabase:
             (improved mode);
         skip_sum_sorted, skip_sum_order ``[S*K]``: their ascending edge-length sums and row indices;
         skip_aux_xy ``[S*K, 2] float32``: standardised coordinates (frame of ``k -> C1``) of the
-            view's first star, the one an observed view's nearest neighbour stands for.
+            view's first star, the one an observed view's nearest neighbour stands for;
+        features_by_sum ``[K, 12]``, skip_features_by_sum ``[S*K, 12] float32``: the feature rows in
+            ``sum_order[0]`` / ``skip_sum_order`` order, invalid rows ``+inf``, so that a window of
+            eqs. 7-9 is one contiguous slice (what the window matcher reads instead of ``features``).
     Static: fov_deg, r_max (tangent units), capacity ``M``, catalog name.
     """
 
@@ -85,6 +88,8 @@ class GuideDatabase:
     skip_sum_sorted: jax.Array
     skip_sum_order: jax.Array
     skip_aux_xy: jax.Array
+    features_by_sum: jax.Array
+    skip_features_by_sum: jax.Array
     fov_deg: float
     r_max: float
     capacity: int
@@ -93,11 +98,11 @@ class GuideDatabase:
     _ARRAYS = (
         "ids", "magnitudes", "unit_vectors", "features", "feature_valid", "sum_sorted",
         "sum_order", "nbr_xy", "nbr_index", "c1_dist_rad", "skip_features", "skip_valid",
-        "skip_sum_sorted", "skip_sum_order", "skip_aux_xy",
+        "skip_sum_sorted", "skip_sum_order", "skip_aux_xy", "features_by_sum", "skip_features_by_sum",
     )
-    _MATCHING = ("ids", "features", "sum_sorted", "sum_order")
+    _MATCHING = ("ids", "features_by_sum", "sum_sorted", "sum_order")  # the window matcher's reads
     _VERIFICATION = ("nbr_xy", "nbr_index", "magnitudes")
-    _SKIP = ("skip_features", "skip_sum_sorted", "skip_sum_order", "skip_aux_xy")
+    _SKIP = ("skip_features_by_sum", "skip_sum_sorted", "skip_sum_order", "skip_aux_xy")
 
     def tree_flatten(self):
         return tuple(getattr(self, n) for n in self._ARRAYS), (
@@ -235,6 +240,8 @@ def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
     skip_sums = np.full(n_skip * k, INVALID_SUM, dtype=np.float64)
     skip_sums[skip_valid] = skip_features[skip_valid][:, EDGE_COLUMNS].sum(axis=1)
     skip_order = np.argsort(skip_sums, kind="stable")
+    by_sum = np.where(feature_valid[:, None], features, np.inf)[sum_order[0]]
+    skip_by_sum = np.where(skip_valid[:, None], skip_features, np.inf)[skip_order]
 
     return GuideDatabase(
         ids=jnp.asarray(cat.ids.astype(np.int32)),
@@ -252,6 +259,8 @@ def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
         skip_sum_sorted=jnp.asarray(skip_sums[skip_order].astype(np.float32)),
         skip_sum_order=jnp.asarray(skip_order.astype(np.int32)),
         skip_aux_xy=jnp.asarray(skip_aux.astype(np.float32)),
+        features_by_sum=jnp.asarray(by_sum.astype(np.float32)),
+        skip_features_by_sum=jnp.asarray(skip_by_sum.astype(np.float32)),
         fov_deg=fov_deg,
         r_max=float(r_max),
         capacity=int(capacity),

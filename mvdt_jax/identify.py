@@ -40,6 +40,7 @@ MODES = ("faithful", "improved")
 MATCHERS = ("window", "brute")
 REFERENCE_RULES = ("random", "centre")
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
+BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket
 
 _trace_count = 0
 
@@ -100,7 +101,8 @@ class MVDTConfig:
     lam: reference stars per map (None = all N); views: 1 or 2; triangles: 1 or 2 per view;
     matcher: "window" or "brute"; window: candidates per window search; box: verification box side
     in standardised units; strip: guide neighbours tested per point in verification (0 = all M);
-    reference: "random" (faithful) or "centre"; chunk: maps vectorised at once.
+    reference: "random" (faithful) or "centre"; chunk: maps vectorised at once; buckets: kernels for
+    maps of different sizes (:func:`size_buckets`; 1 = every map at the batch's padded size).
     Improved-mode switches: n_cand: guide candidates kept per view (top-k of eq. 6); verify_top: verify
     only the hypotheses with the smallest s (0 = all); one_to_one: one point per catalog star; refine:
     camera fit + relabel against the catalog stars in the field (refine_rounds times); fit_centre /
@@ -138,6 +140,7 @@ class MVDTConfig:
     skip_window: int = 256
     max_focal_error: float = 0.05
     known_centre: bool = False  # set by identify() when an optical centre is given
+    buckets: int = 3  # kernels per padded size (size_buckets); each adds about 2 s (faithful) of compile
 
     def validate(self):
         if self.lam is not None and (isinstance(self.lam, bool) or not isinstance(self.lam, int | np.integer)
@@ -157,7 +160,7 @@ class MVDTConfig:
             raise ValueError(f"box must be > 0, got {self.box!r}")
         if self.reference not in REFERENCE_RULES:
             raise ValueError(f"reference must be one of {REFERENCE_RULES}, got {self.reference!r}")
-        for name in ("chunk", "n_cand", "refine_rounds", "min_matches", "skip_window"):
+        for name in ("chunk", "n_cand", "refine_rounds", "min_matches", "skip_window", "buckets"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -173,7 +176,7 @@ class MVDTConfig:
 
 
 IMPROVED = dict(reference="centre", n_cand=3, one_to_one=True, refine=True, reject=True, skip=True,
-                verify_top=64, chunk=64)
+                verify_top=64, chunk=64, buckets=2)
 """The switches that make ``mode="improved"`` (each can be turned off for an ablation). ``chunk=64``
 is not a switch: the committed improved-mode results were made with it, and a different chunk can
 change labels in rare maps (float rounding of the camera fit across vectorisation widths)."""
@@ -188,17 +191,19 @@ def _feature_columns(triangles: int):
     return np.array(cols), np.array(edges)
 
 
-def select_references(xy, valid, key, n_refs: int, rule: str):
+def select_references(xy, valid, key, n_refs: int, rule: str, draws=None):
     """Indices ``[R]`` of the reference stars and their mask ``[R]``.
 
-    ``random``: a uniformly random subset of the valid points (all of them when ``R >= N_valid``);
+    ``random``: a uniformly random subset of the valid points (all of them when ``R >= N_valid``),
+    ranked by ``draws [N]`` (uniform on [0, 1), one per point) or, without them, by draws from ``key``;
     ``centre``: the valid points nearest the centroid of the valid points first.
     """
     n = xy.shape[0]
     if n_refs >= n:
         return jnp.arange(n), valid
     if rule == "random":
-        score = jnp.where(valid, jax.random.uniform(key, (n,)), 2.0)
+        u = jax.random.uniform(key, (n,)) if draws is None else draws
+        score = jnp.where(valid, u, 2.0)
     else:
         w = valid.astype(xy.dtype)
         centroid = (w[:, None] * xy).sum(0) / jnp.maximum(w.sum(), 1.0)
@@ -264,35 +269,36 @@ def match_window(f, f_ok, db: GuideDatabase, triangles: int, window: int, n_cand
 
     Returns (guide indices ``[Q, n_cand]``, s ``[Q, n_cand]`` ascending, certified-exact ``[Q]``)."""
     cols, edges = _feature_columns(triangles)
-    row = 0 if triangles == 2 else 1
-    return _window_search(f, f_ok, db.features[:, cols], db.feature_valid, db.sum_sorted[row],
-                          db.sum_order[row], edges, window, n_cand)
+    if triangles == 2:
+        return _window_search(f, f_ok, db.features_by_sum, db.sum_sorted[0], db.sum_order[0], edges,
+                              window, n_cand)
+    table = jnp.where(db.feature_valid[:, None], db.features[:, cols], jnp.inf)[db.sum_order[1]]
+    return _window_search(f, f_ok, table, db.sum_sorted[1], db.sum_order[1], edges, window, n_cand)
 
 
 def match_skip(f, f_ok, db: GuideDatabase, window: int, n_cand: int = 1):
     """Eq. 6 against the one-missing-neighbour table (double triangles only): the ``n_cand`` best rows
     ``[Q, n_cand]`` (row ``p*K + k``: pattern ``p`` of guide star ``k``), s ascending, certified."""
     _, edges = _feature_columns(2)
-    return _window_search(f, f_ok, db.skip_features, db.skip_valid, db.skip_sum_sorted, db.skip_sum_order,
+    return _window_search(f, f_ok, db.skip_features_by_sum, db.skip_sum_sorted, db.skip_sum_order,
                           edges, window, n_cand)
 
 
-def _window_search(f, f_ok, table, table_ok, sums, order, edges, window: int, n_cand: int):
-    """The window search of eqs. 7-9 over any feature ``table [T, C]`` with ascending ``sums [T]``
-    and their row ``order [T]``: (rows ``[Q, n_cand]``, s ``[Q, n_cand]``, certified ``[Q]``)."""
+def _window_search(f, f_ok, table_by_sum, sums, order, edges, window: int, n_cand: int):
+    """The window search of eqs. 7-9 over a feature table ``table_by_sum [T, C]`` stored in the order
+    of its ascending edge-length ``sums [T]`` (invalid rows +inf), ``order [T]`` the row index of
+    each entry: (rows ``[Q, n_cand]``, s ``[Q, n_cand]``, certified ``[Q]``). A window is a
+    contiguous slice of the table -- one block copy per query, not ``W`` scattered row reads."""
     k = sums.shape[0]
     w = min(window, k)
     n_cand = min(n_cand, w)
     l_f = jnp.sum(f[:, edges], axis=-1)
     pos = jnp.searchsorted(sums, l_f)
     lo = jnp.clip(pos - w // 2, 0, k - w)
-    cand_pos = lo[:, None] + jnp.arange(w)[None, :]
-    cand = order[cand_pos]  # [Q, W]
-    h = table[cand]  # [Q, W, C]
+    h = jax.vmap(lambda start: jax.lax.dynamic_slice_in_dim(table_by_sum, start, w))(lo)  # [Q, W, C]
     d = jnp.sum(jnp.abs(f[:, None, :] - h), axis=-1)
-    d = jnp.where(table_ok[cand], d, jnp.inf)
     s, j = _top_smallest(d, n_cand)
-    kbest = jnp.take_along_axis(cand, j, axis=1)
+    kbest = order[lo[:, None] + j]
     worst = s[:, -1]
     left_gap = jnp.where(lo > 0, l_f - sums[jnp.maximum(lo - 1, 0)], jnp.inf)
     right_gap = jnp.where(lo + w < k, sums[jnp.minimum(lo + w, k - 1)] - l_f, jnp.inf)
@@ -359,13 +365,14 @@ def one_to_one(labels, offset, valid):
     return jnp.where(jnp.any(beaten, axis=1), -1, labels)
 
 
-def _hypotheses(xy, valid, key, db: GuideDatabase, cfg: MVDTConfig):
-    """Steps 1-6 for one right-handed map: the winning hypothesis and its labels (guide indices)."""
+def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
+    """Steps 1-6 for one right-handed map: the winning hypothesis and its labels (guide indices).
+    ``draws [N]``: the uniform numbers that rank the points for a random reference choice."""
     n = xy.shape[0]
     n_valid = jnp.sum(valid)
     nbr, nbr_ok, nbr_d2 = nearest_neighbours(xy, valid, 4)
     n_refs = n if cfg.lam is None else min(cfg.lam, n)
-    ref, ref_ok = select_references(xy, valid, key, n_refs, cfg.reference)
+    ref, ref_ok = select_references(xy, valid, None, n_refs, cfg.reference, draws=draws)
     f, f_ok = view_features(xy, nbr, nbr_ok, nbr_d2, ref, ref_ok, n_valid, cfg.views, cfg.triangles)
     r_, v_ = f.shape[0], f.shape[1]
     f = f.reshape(r_ * v_, -1)
@@ -436,17 +443,20 @@ def relabel(xy, valid, att, db: GuideDatabase, cfg: MVDTConfig):
     return jnp.where(ok, cand[j], -1)
 
 
-def _identify_one(xy, valid, key, camera, db: GuideDatabase, cfg: MVDTConfig):
-    """One right-handed map; ``camera [3]``: optical centre (x, y) and the expected focal length
-    (0 = unknown), in input units."""
+def _identify_one(xy, valid, draws, camera, db: GuideDatabase, cfg: MVDTConfig):
+    """One right-handed map ``xy [N, 2]``, ``valid [N]``; ``draws [N]``: uniform numbers ranking the
+    points for a random reference choice; ``camera [3]``: optical centre (x, y) and the expected focal
+    length (0 = unknown), in input units."""
     centre, focal0 = camera[:2], camera[2]
-    hyp = _hypotheses(xy, valid, key, db, cfg)
+    hyp = _hypotheses(xy, valid, draws, db, cfg)
     lab = hyp["labels"]
     att = _fit(xy, lab, centre, db, cfg)
-    if cfg.refine:
-        for _ in range(cfg.refine_rounds):
-            lab = relabel(xy, valid, att, db, cfg)
-            att = _fit(xy, lab, centre, db, cfg)
+    if cfg.refine:  # a loop, not unrolled: the camera fit is compiled once more rather than per round
+        def round_(_, carry):
+            new_lab = relabel(xy, valid, carry[1], db, cfg)
+            return new_lab, _fit(xy, new_lab, centre, db, cfg)
+
+        lab, att = jax.lax.fori_loop(0, cfg.refine_rounds, round_, (lab, att))
     n_lab = jnp.sum(lab >= 0)
     accepted = hyp["found"]
     if cfg.reject:
@@ -479,9 +489,78 @@ def _identify_one(xy, valid, key, camera, db: GuideDatabase, cfg: MVDTConfig):
     )
 
 
+def size_buckets(n: int, buckets: int) -> tuple:
+    """The point capacities (ascending, the last is ``n``) a batch of ``n``-point maps is cut into:
+    ``n`` halved ``buckets - 1`` times, each rounded up to a multiple of 8 (duplicates dropped), e.g.
+    ``size_buckets(56, 3) == (16, 32, 56)``. The cost of a map grows about as the square of its
+    capacity, and a compiled kernel per bucket adds about its compile time to the first call."""
+    sizes = {n}
+    for j in range(1, buckets):
+        sizes.add(min(n, max(8, 8 * -(-(n >> j) // 8))))
+    return tuple(sorted(sizes))
+
+
+def _pad_points(res: Identification, n: int) -> Identification:
+    """Pad the per-point fields of a chunk's result ``[C, S]`` to ``[C, n]`` (-1 labels, NaN residuals)."""
+    pad = n - res.labels.shape[1]
+    if pad == 0:
+        return res
+    return res._replace(labels=jnp.pad(res.labels, ((0, 0), (0, pad)), constant_values=-1),
+                        residual_arcsec=jnp.pad(res.residual_arcsec, ((0, 0), (0, pad)),
+                                                constant_values=jnp.nan))
+
+
 def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
-    fn = partial(_identify_one, db=db, cfg=cfg)
-    return jax.lax.map(lambda a: fn(*a), (xy, valid, keys, centres), batch_size=min(cfg.chunk, xy.shape[0]))
+    """Identify ``[B, N]`` maps in chunks of ``cfg.chunk`` (``B`` a multiple of it, or below it).
+
+    Every cost of a map grows with its padded size ``N`` (``N`` references, each verified against
+    ``N`` points), so the maps are sorted by their number of valid points, each map's valid points are
+    moved to the front (order kept), and each chunk runs the kernel compiled for the smallest of
+    :func:`size_buckets` that holds all its valid points (``lax.switch``: one branch runs). Every step
+    masks invalid points and breaks ties by index, so the labels equal the unbucketed ones (the camera
+    fit's float32 sums can round differently over a shorter padding, which moves an ill-conditioned
+    fit and, in improved mode, rarely a label); points and maps are put back in input order at the
+    end. Batches with fewer than ``BUCKET_MIN_CHUNKS * buckets`` chunks per device use one kernel."""
+    b, n = xy.shape[:2]
+    chunk = min(cfg.chunk, b)
+    one = partial(_identify_one, db=db, cfg=cfg)
+    fn = jax.vmap(one)
+    if cfg.lam is None or cfg.reference != "random" or cfg.lam >= n:
+        draws = jnp.zeros((b, n), xy.dtype)  # unused: no random choice
+    else:
+        draws = jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
+    # each bucket's kernel costs a compile; it pays only with several chunks per bucket to run
+    sizes = size_buckets(n, cfg.buckets) if b // chunk >= BUCKET_MIN_CHUNKS * cfg.buckets else (n,)
+    if len(sizes) == 1:
+        return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
+    point_order = jnp.argsort(~valid, axis=1, stable=True)  # [B, N]: valid points first, order kept
+    n_valid = jnp.sum(valid, axis=1)
+    map_order = jnp.argsort(n_valid, stable=True)  # [B]
+    perm = point_order[map_order]
+    take = jax.vmap(lambda a, i: a[i])
+    args = (take(xy[map_order], perm), take(valid[map_order], perm), take(draws[map_order], perm),
+            centres[map_order])
+    args = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]), args)
+    size_arr = jnp.array(sizes)
+
+    def branch(s):
+        return lambda a: _pad_points(fn(a[0][:, :s], a[1][:, :s], a[2][:, :s], a[3]), n)
+
+    def one_chunk(a):
+        need = jnp.max(jnp.sum(a[1], axis=1))
+        return jax.lax.switch(jnp.searchsorted(size_arr, need), [branch(s) for s in sizes], a)
+
+    res = jax.lax.map(one_chunk, args)
+    res = jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), res)
+    # back to input order: the chunk's point p is input point perm[p]; map i is input map map_order[i]
+    labels = jnp.full((b, n), -1, jnp.int32).at[jnp.arange(b)[:, None], perm].set(res.labels)
+    resid = jnp.full((b, n), jnp.nan, res.residual_arcsec.dtype).at[jnp.arange(b)[:, None], perm].set(
+        res.residual_arcsec)
+    ref_index = jnp.where(res.ref_index >= 0, jnp.take_along_axis(perm, jnp.maximum(res.ref_index, 0)[:, None],
+                                                                  axis=1)[:, 0], -1)
+    res = res._replace(labels=labels, residual_arcsec=resid, ref_index=ref_index.astype(jnp.int32))
+    inverse = jnp.argsort(map_order)
+    return jax.tree_util.tree_map(lambda a: a[inverse], res)
 
 
 @partial(jax.jit, static_argnames=("cfg", "n_devices"))

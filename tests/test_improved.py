@@ -30,7 +30,7 @@ def test_improved_labels_are_one_to_one(db12, noisy):
         assert len(ids) == len(set(ids))
 
 
-@pytest.mark.parametrize("switch", sorted(set(IMPROVED) - {"chunk"}))
+@pytest.mark.parametrize("switch", sorted(set(IMPROVED) - {"chunk", "buckets"}))
 def test_each_switch_can_be_turned_off(db12, noisy, switch):
     off = {"reference": "random", "n_cand": 1, "verify_top": 0}.get(switch, False)
     off = {switch: off}
