@@ -556,8 +556,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     labels = jnp.full((b, n), -1, jnp.int32).at[jnp.arange(b)[:, None], perm].set(res.labels)
     resid = jnp.full((b, n), jnp.nan, res.residual_arcsec.dtype).at[jnp.arange(b)[:, None], perm].set(
         res.residual_arcsec)
-    ref_index = jnp.where(res.ref_index >= 0, jnp.take_along_axis(perm, jnp.maximum(res.ref_index, 0)[:, None],
-                                                                  axis=1)[:, 0], -1)
+    ref_in = jnp.take_along_axis(perm, jnp.maximum(res.ref_index, 0)[:, None], axis=1)[:, 0]
+    ref_index = jnp.where(res.ref_index >= 0, ref_in, -1)
     res = res._replace(labels=labels, residual_arcsec=resid, ref_index=ref_index.astype(jnp.int32))
     inverse = jnp.argsort(map_order)
     return jax.tree_util.tree_map(lambda a: a[inverse], res)
