@@ -67,9 +67,10 @@ class GuideDatabase:
         skip_sum_sorted, skip_sum_order ``[S*K]``: their ascending edge-length sums and row indices;
         skip_aux_xy ``[S*K, 2] float32``: standardised coordinates (frame of ``k -> C1``) of the
             view's first star, the one an observed view's nearest neighbour stands for;
-        features_by_sum ``[K, 12]``, skip_features_by_sum ``[S*K, 12] float32``: the feature rows in
-            ``sum_order[0]`` / ``skip_sum_order`` order, invalid rows ``+inf``, so that a window of
-            eqs. 7-9 is one contiguous slice (what the window matcher reads instead of ``features``).
+        features_by_sum ``[12, K]``, skip_features_by_sum ``[12, S*K] float32``: the features,
+            feature-major, their columns in ``sum_order[0]`` / ``skip_sum_order`` order, invalid
+            ones ``+inf``, so that a window of eqs. 7-9 is one contiguous slice (what the window
+            matcher reads instead of ``features``).
     Static: fov_deg, r_max (tangent units), capacity ``M``, catalog name.
     """
 
@@ -240,8 +241,8 @@ def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
     skip_sums = np.full(n_skip * k, INVALID_SUM, dtype=np.float64)
     skip_sums[skip_valid] = skip_features[skip_valid][:, EDGE_COLUMNS].sum(axis=1)
     skip_order = np.argsort(skip_sums, kind="stable")
-    by_sum = np.where(feature_valid[:, None], features, np.inf)[sum_order[0]]
-    skip_by_sum = np.where(skip_valid[:, None], skip_features, np.inf)[skip_order]
+    by_sum = np.where(feature_valid[:, None], features, np.inf)[sum_order[0]].T
+    skip_by_sum = np.where(skip_valid[:, None], skip_features, np.inf)[skip_order].T
 
     return GuideDatabase(
         ids=jnp.asarray(cat.ids.astype(np.int32)),

@@ -123,7 +123,7 @@ class MVDTConfig:
     box: float = 0.1
     strip: int = 8
     reference: str = "random"
-    chunk: int = 8  # CPU caches: 1.3-1.7x faster than 64 for faithful, same labels (experiments/bench.py)
+    chunk: int = 16  # with size buckets the fastest on this CPU for faithful (8: -15 %, 64: -25 %), same labels
     n_cand: int = 1
     verify_top: int = 0
     one_to_one: bool = False
@@ -272,7 +272,7 @@ def match_window(f, f_ok, db: GuideDatabase, triangles: int, window: int, n_cand
     if triangles == 2:
         return _window_search(f, f_ok, db.features_by_sum, db.sum_sorted[0], db.sum_order[0], edges,
                               window, n_cand)
-    table = jnp.where(db.feature_valid[:, None], db.features[:, cols], jnp.inf)[db.sum_order[1]]
+    table = jnp.where(db.feature_valid[:, None], db.features[:, cols], jnp.inf)[db.sum_order[1]].T
     return _window_search(f, f_ok, table, db.sum_sorted[1], db.sum_order[1], edges, window, n_cand)
 
 
@@ -285,19 +285,23 @@ def match_skip(f, f_ok, db: GuideDatabase, window: int, n_cand: int = 1):
 
 
 def _window_search(f, f_ok, table_by_sum, sums, order, edges, window: int, n_cand: int):
-    """The window search of eqs. 7-9 over a feature table ``table_by_sum [T, C]`` stored in the order
-    of its ascending edge-length ``sums [T]`` (invalid rows +inf), ``order [T]`` the row index of
-    each entry: (rows ``[Q, n_cand]``, s ``[Q, n_cand]``, certified ``[Q]``). A window is a
-    contiguous slice of the table -- one block copy per query, not ``W`` scattered row reads."""
+    """The window search of eqs. 7-9 over a feature table ``table_by_sum [C, T]`` (feature-major)
+    whose columns follow its ascending edge-length ``sums [T]`` (invalid columns +inf), ``order [T]``
+    the row index of each entry: (rows ``[Q, n_cand]``, s ``[Q, n_cand]``, certified ``[Q]``).
+    A window is one contiguous ``[C, W]`` slice per query, and eq. 6 runs along ``W`` (vectorised)."""
     k = sums.shape[0]
     w = min(window, k)
     n_cand = min(n_cand, w)
     l_f = jnp.sum(f[:, edges], axis=-1)
     pos = jnp.searchsorted(sums, l_f)
     lo = jnp.clip(pos - w // 2, 0, k - w)
-    h = jax.vmap(lambda start: jax.lax.dynamic_slice_in_dim(table_by_sum, start, w))(lo)  # [Q, W, C]
-    d = jnp.sum(jnp.abs(f[:, None, :] - h), axis=-1)
-    s, j = _top_smallest(d, n_cand)
+    h = jax.vmap(lambda start: jax.lax.dynamic_slice_in_dim(table_by_sum, start, w, axis=1))(lo)  # [Q, C, W]
+    d = jnp.sum(jnp.abs(f[:, :, None] - h), axis=1)  # [Q, W]
+    if n_cand == 1:  # argmin: the first of equal minima, as top_k would pick
+        j = jnp.argmin(d, axis=1)[:, None]
+        s = jnp.take_along_axis(d, j, axis=1)
+    else:
+        s, j = _top_smallest(d, n_cand)
     kbest = order[lo[:, None] + j]
     worst = s[:, -1]
     left_gap = jnp.where(lo > 0, l_f - sums[jnp.maximum(lo - 1, 0)], jnp.inf)

@@ -101,14 +101,14 @@ def test_small_batches_use_one_kernel(db12, ragged):
 def test_sum_ordered_tables(db12):
     order = np.asarray(db12.sum_order[0])
     feats, ok = np.asarray(db12.features), np.asarray(db12.feature_valid)
-    by_sum = np.asarray(db12.features_by_sum)
+    by_sum = np.asarray(db12.features_by_sum).T
     np.testing.assert_array_equal(by_sum[ok[order]], feats[order][ok[order]])
     assert np.all(np.isinf(by_sum[~ok[order]]))
     s = np.asarray(db12.sum_sorted[0])
     assert np.all(np.diff(s) >= 0)
     skip_order = np.asarray(db12.skip_sum_order)
     skip_ok = np.asarray(db12.skip_valid)[skip_order]
-    skip_by_sum = np.asarray(db12.skip_features_by_sum)
+    skip_by_sum = np.asarray(db12.skip_features_by_sum).T
     np.testing.assert_array_equal(skip_by_sum[skip_ok], np.asarray(db12.skip_features)[skip_order][skip_ok])
     assert np.all(np.isinf(skip_by_sum[~skip_ok]))
     assert db12.nbytes("matching") == sum(a.nbytes for a in (db12.ids, db12.features_by_sum, db12.sum_sorted,
