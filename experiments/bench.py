@@ -104,7 +104,8 @@ class BenchConfig:
     width_px: int = 1024
     noise_px: float = 0.5
     improved: bool = True
-    peer_overrides: tuple = ({"chunk": 8}, {"mode": "improved", "chunk": 8})  # identify(**override) rows
+    # identify(**override) rows: the unbucketed kernel beside the default, measured in the same run
+    peer_overrides: tuple = ({"buckets": 1}, {"mode": "improved", "buckets": 1})
     latency: bool = True
     latency_frames: int = 1000  # frames whose single-frame tetra3rs time is measured
     # 2. paper
@@ -1598,13 +1599,17 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
         )
         + (f", the {cfg_m.verify_top} best verified" if getattr(cfg_m, "verify_top", 0) else "")
         + f", W = {cfg_m.window}, M = {db.capacity}, T = {cfg_m.strip}, K = {k}, chunk = {cfg_m.chunk}"
-        + (f", relabel rounds {cfg_m.refine_rounds}" if cfg_m.refine else "")
+        + ", `buckets=1` (every map at the padded size; the default size buckets run the same kernels on "
+        "smaller paddings)" + (f", relabel rounds {cfg_m.refine_rounds}" if cfg_m.refine else "")
     )
     # whole identify on device arrays, check=False (kernel only) and the public call (host checks + transfer)
     xy_d, valid_d = jnp.asarray(xy_np), jnp.asarray(valid_np)
-    m_pub = bench.time_identify(fov, xy_pub, valid_pub, None, mode=mode, y_down=True, label="sensor")
+    # buckets=1: one kernel at the padded size N, the shapes the stage functions and counts describe
+    m_pub = bench.time_identify(
+        fov, xy_pub, valid_pub, None, mode=mode, y_down=True, label="sensor buckets=1", buckets=1
+    )
     m_dev = measure(
-        lambda: mj.identify(db, xy_d, valid_d, lam=None, mode=mode, key=cfg.seed, check=False),
+        lambda: mj.identify(db, xy_d, valid_d, lam=None, mode=mode, key=cfg.seed, check=False, buckets=1),
         repeats=cfg.repeats,
         target_s=cfg.target_s,
         max_repeats=cfg.max_repeats,

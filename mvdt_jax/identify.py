@@ -123,7 +123,7 @@ class MVDTConfig:
     box: float = 0.1
     strip: int = 8
     reference: str = "random"
-    chunk: int = 16  # with size buckets the fastest on this CPU for faithful (8: -15 %, 64: -25 %), same labels
+    chunk: int = 16  # with size buckets the fastest for faithful on this CPU (8: -15 %, 64: -25 %)
     n_cand: int = 1
     verify_top: int = 0
     one_to_one: bool = False
