@@ -2,7 +2,8 @@
 
 One map is identified by :func:`_identify_one` (fixed shapes: ``N`` points, ``R`` references,
 ``V`` views, so ``Q = R * V`` hypotheses); a batch runs it under ``vmap`` inside ``lax.map`` chunks,
-compiled once per ``(B, N)`` and configuration.
+compiled once per ``(B, N)`` and configuration; with size buckets (:func:`_map_chunks`) each chunk
+runs the copy compiled for the smallest padding that holds its maps' valid points.
 
 Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, translation):
 1. 4 nearest valid neighbours of every point ``[N, 4]``.
@@ -177,9 +178,10 @@ class MVDTConfig:
 
 IMPROVED = dict(reference="centre", n_cand=3, one_to_one=True, refine=True, reject=True, skip=True,
                 verify_top=64, chunk=64, buckets=2)
-"""The switches that make ``mode="improved"`` (each can be turned off for an ablation). ``chunk=64``
-is not a switch: the committed improved-mode results were made with it, and a different chunk can
-change labels in rare maps (float rounding of the camera fit across vectorisation widths)."""
+"""The switches that make ``mode="improved"`` (each can be turned off for an ablation). ``chunk`` and
+``buckets`` are not switches: ``chunk=64`` is the width the improved results were made with (another
+width can change labels in rare maps: float rounding of the camera fit across vectorisation widths),
+and ``buckets=2`` keeps the compile of the larger improved kernel under 10 s."""
 
 SVST_SI = MVDTConfig(lam=1, views=1, triangles=1)
 """The paper's single-view single-triangle baseline: triangle {M0, M1, M2} of one random reference."""

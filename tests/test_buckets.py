@@ -86,7 +86,7 @@ def _cond_branch_counts(jaxpr) -> list:
 def test_small_batches_use_one_kernel(db12, ragged):
     """Below BUCKET_MIN_CHUNKS chunks per bucket the extra compiles would not pay: one branch."""
     xy, valid = ragged
-    cfg = idm.make_config(None, "faithful", buckets=3)
+    cfg = idm.make_config(None, "faithful", buckets=3, chunk=4)
     n_chunks = idm.BUCKET_MIN_CHUNKS * cfg.buckets
 
     def counts(b):
