@@ -453,8 +453,13 @@ def _identify_one(xy, valid, draws, camera, db: GuideDatabase, cfg: MVDTConfig):
     """One right-handed map ``xy [N, 2]``, ``valid [N]``; ``draws [N]``: uniform numbers ranking the
     points for a random reference choice; ``camera [3]``: optical centre (x, y) and the expected focal
     length (0 = unknown), in input units."""
+    return _finish_one(xy, valid, camera, _hypotheses(xy, valid, draws, db, cfg), db, cfg)
+
+
+def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig):
+    """The camera fit (and improved mode's relabelling and rejection) of one map given its winning
+    hypothesis ``hyp`` (from :func:`_hypotheses`) -> :class:`Identification`."""
     centre, focal0 = camera[:2], camera[2]
-    hyp = _hypotheses(xy, valid, draws, db, cfg)
     lab = hyp["labels"]
     att = _fit(xy, lab, centre, db, cfg)
     if cfg.refine:  # a loop, not unrolled: the camera fit is compiled once more rather than per round
@@ -506,23 +511,14 @@ def size_buckets(n: int, buckets: int) -> tuple:
     return tuple(sorted(sizes))
 
 
-def _pad_points(res: Identification, n: int) -> Identification:
-    """Pad the per-point fields of a chunk's result ``[C, S]`` to ``[C, n]`` (-1 labels, NaN residuals)."""
-    pad = n - res.labels.shape[1]
-    if pad == 0:
-        return res
-    return res._replace(labels=jnp.pad(res.labels, ((0, 0), (0, pad)), constant_values=-1),
-                        residual_arcsec=jnp.pad(res.residual_arcsec, ((0, 0), (0, pad)),
-                                                constant_values=jnp.nan))
-
-
 def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     """Identify ``[B, N]`` maps in chunks of ``cfg.chunk`` (``B`` a multiple of it, or below it).
 
     Every cost of a map grows with its padded size ``N`` (``N`` references, each verified against
     ``N`` points), so the maps are sorted by their number of valid points, each map's valid points are
     moved to the front (order kept), and each chunk runs the kernel compiled for the smallest of
-    :func:`size_buckets` that holds all its valid points (``lax.switch``: one branch runs). Every step
+    :func:`size_buckets` that holds all its valid points (``lax.switch``: one branch runs) to find
+    its winning hypothesis; the camera fit that follows runs at the full padding. Every step
     masks invalid points and breaks ties by index, so the labels equal the unbucketed ones (the camera
     fit's float32 sums can round differently over a shorter padding, which moves an ill-conditioned
     fit and, in improved mode, rarely a label); points and maps are put back in input order at the
@@ -530,7 +526,6 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     b, n = xy.shape[:2]
     chunk = min(cfg.chunk, b)
     one = partial(_identify_one, db=db, cfg=cfg)
-    fn = jax.vmap(one)
     if cfg.lam is None or cfg.reference != "random" or cfg.lam >= n:
         draws = jnp.zeros((b, n), xy.dtype)  # unused: no random choice
     else:
@@ -549,12 +544,20 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     args = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]), args)
     size_arr = jnp.array(sizes)
 
-    def branch(s):
-        return lambda a: _pad_points(fn(a[0][:, :s], a[1][:, :s], a[2][:, :s], a[3]), n)
+    hyp_fn = jax.vmap(partial(_hypotheses, db=db, cfg=cfg))
+    finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
+
+    def branch(s):  # the hypotheses at padding s; their labels padded back to n
+        def run(a):
+            hyp = hyp_fn(a[0][:, :s], a[1][:, :s], a[2][:, :s])
+            return {**hyp, "labels": jnp.pad(hyp["labels"], ((0, 0), (0, n - s)), constant_values=-1)}
+        return run
 
     def one_chunk(a):
         need = jnp.max(jnp.sum(a[1], axis=1))
-        return jax.lax.switch(jnp.searchsorted(size_arr, need), [branch(s) for s in sizes], a)
+        hyp = jax.lax.switch(jnp.searchsorted(size_arr, need), [branch(s) for s in sizes], a)
+        # the camera fit (linear in n, the largest kernel to compile) once, at the full padding
+        return finish(a[0], a[1], a[3], hyp)
 
     res = jax.lax.map(one_chunk, args)
     res = jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), res)
