@@ -334,10 +334,12 @@ def verify(xy, valid, origin, aux, guide, db: GuideDatabase, box: float, strip: 
     g_xy = db.nbr_xy[guide]  # [M, 2], sorted by X
     g_idx = db.nbr_index[guide]
     m_cap = g_idx.shape[0]
+    g_row_mag = jnp.where(g_idx >= 0, db.magnitudes[jnp.maximum(g_idx, 0)], jnp.inf)  # [M]: one gather
     half = 0.5 * box
     if strip <= 0 or strip >= m_cap:
         cand_xy = jnp.broadcast_to(g_xy[None], (obs.shape[0], m_cap, 2))
         cand_idx = jnp.broadcast_to(g_idx[None], (obs.shape[0], m_cap))
+        cand_mag = jnp.broadcast_to(g_row_mag[None], (obs.shape[0], m_cap))
         certified = jnp.bool_(True)
     else:
         lo = jnp.searchsorted(g_xy[:, 0], obs[:, 0] - half)  # [N]
@@ -346,11 +348,12 @@ def verify(xy, valid, origin, aux, guide, db: GuideDatabase, box: float, strip: 
         pos = jnp.minimum(pos, m_cap - 1)
         cand_xy = g_xy[pos]
         cand_idx = jnp.where(inside, g_idx[pos], -1)
+        cand_mag = g_row_mag[pos]
         nxt = jnp.minimum(lo + strip, m_cap - 1)
         ok_pt = (lo + strip >= m_cap) | (g_xy[nxt, 0] > obs[:, 0] + half) | ~valid
         certified = jnp.all(ok_pt)
     g_ok = cand_idx >= 0
-    g_mag = jnp.where(g_ok, db.magnitudes[jnp.maximum(cand_idx, 0)], jnp.inf)
+    g_mag = jnp.where(g_ok, cand_mag, jnp.inf)
     inbox = jnp.all(jnp.abs(obs[:, None, :] - cand_xy) <= half, axis=-1) & g_ok & valid[:, None]
     m = jnp.argmin(jnp.where(inbox, g_mag, jnp.inf), axis=1)
     hit = jnp.any(inbox, axis=1)
