@@ -457,12 +457,44 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--out", default=None, help="write the table to this CSV file (default: stdout)")
     i.add_argument("--plot", default=None, help="write a PNG of the observed and the catalog map")
     i.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    for sp in (d, i):
+        sp.add_argument("--no-cache", action="store_true",
+                        help="do not keep compiled kernels between runs (default: kept in "
+                             "$MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/xla; "
+                             "MVDT_JAX_CACHE_DIR=0 turns it off)")
     return p
+
+
+def compilation_cache_dir() -> str | None:
+    """Where the CLI keeps XLA's compiled kernels between runs: ``$MVDT_JAX_CACHE_DIR``, else
+    ``$XDG_CACHE_HOME/mvdt_jax/xla`` (``~/.cache/mvdt_jax/xla``); ``None`` when
+    ``MVDT_JAX_CACHE_DIR`` is empty or ``0`` (off)."""
+    env = os.environ.get("MVDT_JAX_CACHE_DIR")
+    if env is not None:
+        return None if env in ("", "0") else env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "mvdt_jax", "xla")
+
+
+def _enable_compilation_cache(path: str | None) -> None:
+    """Compiling the identifier takes seconds and a CLI run compiles it anew; JAX's persistent cache
+    lets a second run with the same shapes load it instead. Failures only cost the speed-up."""
+    if path is None:
+        return
+    try:
+        os.makedirs(path, exist_ok=True)
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    except (OSError, AttributeError, ValueError):
+        pass
 
 
 def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input / option / output)."""
     args = build_parser().parse_args(argv)
+    _enable_compilation_cache(None if args.no_cache else compilation_cache_dir())
     try:
         if args.command == "demo":
             return _demo(args)

@@ -1,3 +1,5 @@
+import os
+
 import jax
 import numpy as np
 import pytest
@@ -6,6 +8,8 @@ import mvdt_jax as mj
 from mvdt_jax.catalog import Catalog
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+# in-process CLI calls would switch on JAX's persistent compilation cache for the whole test session
+os.environ["MVDT_JAX_CACHE_DIR"] = "0"
 
 
 @pytest.fixture(scope="session")

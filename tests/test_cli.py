@@ -314,3 +314,31 @@ def test_demo_subcommand_is_wired(monkeypatch):
     from mvdt_jax.__main__ import main as module_main
 
     assert module_main is cli.main
+
+
+def test_compilation_cache_dir(monkeypatch, tmp_path):
+    monkeypatch.setenv("MVDT_JAX_CACHE_DIR", str(tmp_path / "c"))
+    assert cli.compilation_cache_dir() == str(tmp_path / "c")
+    for off in ("", "0"):
+        monkeypatch.setenv("MVDT_JAX_CACHE_DIR", off)
+        assert cli.compilation_cache_dir() is None
+    monkeypatch.delenv("MVDT_JAX_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cli.compilation_cache_dir() == str(tmp_path / "xdg" / "mvdt_jax" / "xla")
+
+
+def test_cli_keeps_compiled_kernels_between_runs(tmp_path):
+    """A run writes XLA's compiled kernels to the cache folder (a second run loads them: about 2x faster
+    start-up here, docs/CLI.md); ``--no-cache`` writes nothing."""
+    import os
+
+    env = {**os.environ, "MVDT_JAX_CACHE_DIR": str(tmp_path / "cache")}
+    cmd = [sys.executable, "-m", "mvdt_jax", "identify", str(XINGTU01), "--fov", "12", "--out",
+           str(tmp_path / "o.csv")]
+    off = subprocess.run(cmd + ["--no-cache"], env=env, capture_output=True, text=True, timeout=300)
+    assert off.returncode == 0, off.stderr
+    assert not (tmp_path / "cache").exists()
+    on = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert on.returncode == 0, on.stderr
+    assert len(list((tmp_path / "cache").iterdir())) > 0
+    assert (tmp_path / "o.csv").read_text().count("\n") > 5
