@@ -141,7 +141,7 @@ class MVDTConfig:
     skip_window: int = 256
     max_focal_error: float = 0.05
     known_centre: bool = False  # set by identify() when an optical centre is given
-    buckets: int = 3  # kernels per padded size (size_buckets); each adds about 2 s (faithful) of compile
+    buckets: int = 3  # hypothesis kernels by padded size (size_buckets); each adds ~1 s of compile here
 
     def validate(self):
         if self.lam is not None and (isinstance(self.lam, bool) or not isinstance(self.lam, int | np.integer)
