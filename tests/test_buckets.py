@@ -113,3 +113,17 @@ def test_sum_ordered_tables(db12):
     assert np.all(np.isinf(skip_by_sum[~skip_ok]))
     assert db12.nbytes("matching") == sum(a.nbytes for a in (db12.ids, db12.features_by_sum, db12.sum_sorted,
                                                               db12.sum_order))
+
+
+def test_bucketed_second_batch_does_not_retrace(db12, ragged):
+    """All buckets compile together (one lax.switch): a batch whose maps fall in other buckets reuses
+    the compiled shape."""
+    xy, valid = ragged
+    small = valid.copy()
+    small[:, 20:] = False  # every map in the smallest bucket
+    mj.identify(db12, xy, small, chunk=4)
+    before = idm.trace_count()
+    res = _np(mj.identify(db12, xy[::-1], valid[::-1], chunk=4))
+    assert idm.trace_count() == before
+    one = _np(mj.identify(db12, xy[::-1], valid[::-1], chunk=4, buckets=1))
+    np.testing.assert_array_equal(res.labels, one.labels)
