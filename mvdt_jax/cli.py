@@ -478,7 +478,8 @@ def compilation_cache_dir() -> str | None:
 
 def _enable_compilation_cache(path: str | None) -> None:
     """Compiling the identifier takes seconds and a CLI run compiles it anew; JAX's persistent cache
-    lets a second run with the same shapes load it instead. Failures only cost the speed-up."""
+    lets a second run with the same shapes load it instead. A failure costs only the speed-up, and
+    says so in one line on stderr."""
     if path is None:
         return
     try:
@@ -487,8 +488,9 @@ def _enable_compilation_cache(path: str | None) -> None:
 
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    except (OSError, AttributeError, ValueError):
-        pass
+    except (OSError, AttributeError, ValueError) as exc:
+        print(f"warning: compiled kernels will not be kept ({path}: {exc}); set MVDT_JAX_CACHE_DIR "
+              "to a writable folder, or 0 to turn this off", file=sys.stderr)
 
 
 def main(argv=None) -> int:
