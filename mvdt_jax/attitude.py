@@ -309,10 +309,10 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
     if fit_centre:  # the centre needs more matches than the rotation and scale
         free = jnp.where(n_used >= 4, free, free * jnp.array([1, 1, 1, 1, 0, 0], dt))
 
-    def body(i, carry):
+    def body(wahba, carry):
         rot, cn, fn = carry
-        d, _ = _rays(qn, cn, fn)
-        rot = jnp.where(i < n_wahba, wahba_svd(vn, d, w), rot)
+        if wahba:
+            rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
         delta = _gn_step(rot, qn, vn, w, cn, fn, free)
         rot = _orthonormalise(rot @ _rotvec_to_matrix(delta[:3]))
         fn = jnp.clip(fn + delta[3], 0.5, 2.0)  # the similarity scale is good to a few %
@@ -320,8 +320,10 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
         return rot, cn, fn
 
     n_wahba = min(N_WAHBA, n_iter)
-    init = (jnp.eye(3, dtype=dt), jnp.zeros(2, dt), jnp.ones((), dt))
-    rot, cn, fn = jax.lax.fori_loop(0, n_iter, body, init)
+    carry = (jnp.eye(3, dtype=dt), jnp.zeros(2, dt), jnp.ones((), dt))
+    # two loops: the SVD (a LAPACK call per map) only in the iterations that use it
+    carry = jax.lax.fori_loop(0, n_wahba, lambda _, c: body(True, c), carry)
+    rot, cn, fn = jax.lax.fori_loop(n_wahba, n_iter, lambda _, c: body(False, c), carry)
     if n_iter == 0:
         rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
     d, _ = _rays(qn, cn, fn)

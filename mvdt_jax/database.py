@@ -57,8 +57,11 @@ class GuideDatabase:
         sum_sorted ``[2, K] float32``: ascending edge-length sums (row 0: both triangles, eq. 8;
             row 1: the first triangle only, for single-triangle configurations), invalid last;
         sum_order ``[2, K] int32``: guide index of each sorted entry;
-        nbr_xy ``[K, M, 2] float32``: standardised neighbour coordinates, sorted by X (so that
-            verification can binary-search a strip); padding has ``X = PAD_X`` and sorts last;
+        nbr_table ``[K, M, 3] float32``: per neighbour (X, Y, magnitude): standardised coordinates,
+            sorted by X (so that verification can binary-search a strip and read it as one
+            contiguous slice), and the neighbour's magnitude; padding has ``X = PAD_X`` (sorts
+            last), ``Y = 0`` and magnitude ``+inf``; ``nbr_xy`` (a property) is its ``[K, M, 2]``
+            coordinate part;
         nbr_index ``[K, M] int32``: catalog index of each neighbour, ``-1`` = padding;
         c1_dist_rad ``[K] float32``: ``|k C1|`` in tangent-plane units (radians near the centre);
         skip_features ``[S*K, 12] float32``, skip_valid ``[S*K] bool``: the double-triangle
@@ -81,7 +84,7 @@ class GuideDatabase:
     feature_valid: jax.Array
     sum_sorted: jax.Array
     sum_order: jax.Array
-    nbr_xy: jax.Array
+    nbr_table: jax.Array
     nbr_index: jax.Array
     c1_dist_rad: jax.Array
     skip_features: jax.Array
@@ -98,11 +101,11 @@ class GuideDatabase:
 
     _ARRAYS = (
         "ids", "magnitudes", "unit_vectors", "features", "feature_valid", "sum_sorted",
-        "sum_order", "nbr_xy", "nbr_index", "c1_dist_rad", "skip_features", "skip_valid",
+        "sum_order", "nbr_table", "nbr_index", "c1_dist_rad", "skip_features", "skip_valid",
         "skip_sum_sorted", "skip_sum_order", "skip_aux_xy", "features_by_sum", "skip_features_by_sum",
     )
     _MATCHING = ("ids", "features_by_sum", "sum_sorted", "sum_order")  # the window matcher's reads
-    _VERIFICATION = ("nbr_xy", "nbr_index", "magnitudes")
+    _VERIFICATION = ("nbr_table", "nbr_index")
     _SKIP = ("skip_features_by_sum", "skip_sum_sorted", "skip_sum_order", "skip_aux_xy")
 
     def tree_flatten(self):
@@ -113,6 +116,11 @@ class GuideDatabase:
     @classmethod
     def tree_unflatten(cls, aux, children):
         return cls(*children, *aux)
+
+    @property
+    def nbr_xy(self) -> jax.Array:
+        """``[K, M, 2]`` standardised neighbour coordinates (X-sorted; padding ``X = PAD_X``)."""
+        return self.nbr_table[..., :2]
 
     @property
     def n_stars(self) -> int:
@@ -244,6 +252,7 @@ def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
     by_sum = np.where(feature_valid[:, None], features, np.inf)[sum_order[0]].T
     skip_by_sum = np.where(skip_valid[:, None], skip_features, np.inf)[skip_order].T
 
+    nbr_mag = np.where(nbr_index >= 0, cat.magnitudes[np.maximum(nbr_index, 0)], np.inf)
     return GuideDatabase(
         ids=jnp.asarray(cat.ids.astype(np.int32)),
         magnitudes=jnp.asarray(cat.magnitudes.astype(np.float32)),
@@ -252,7 +261,7 @@ def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
         feature_valid=jnp.asarray(feature_valid),
         sum_sorted=jnp.asarray(sum_sorted.astype(np.float32)),
         sum_order=jnp.asarray(sum_order.astype(np.int32)),
-        nbr_xy=jnp.asarray(nbr_xy.astype(np.float32)),
+        nbr_table=jnp.asarray(np.concatenate([nbr_xy, nbr_mag[..., None]], axis=-1).astype(np.float32)),
         nbr_index=jnp.asarray(nbr_index.astype(np.int32)),
         c1_dist_rad=jnp.asarray(c1_dist.astype(np.float32)),
         skip_features=jnp.asarray(skip_features.astype(np.float32)),

@@ -331,34 +331,30 @@ def verify(xy, valid, origin, aux, guide, db: GuideDatabase, box: float, strip: 
     if aux_xy is not None:  # complex product: the frame with Mj at 1 -> the frame with C1 at 1
         obs = jnp.stack([obs[:, 0] * aux_xy[0] - obs[:, 1] * aux_xy[1],
                          obs[:, 0] * aux_xy[1] + obs[:, 1] * aux_xy[0]], axis=-1)
-    g_xy = db.nbr_xy[guide]  # [M, 2], sorted by X
+    row = db.nbr_table[guide]  # [M, 3]: X (sorted), Y, magnitude (padding: X = PAD_X, +inf)
     g_idx = db.nbr_index[guide]
     m_cap = g_idx.shape[0]
-    g_row_mag = jnp.where(g_idx >= 0, db.magnitudes[jnp.maximum(g_idx, 0)], jnp.inf)  # [M]: one gather
     half = 0.5 * box
     if strip <= 0 or strip >= m_cap:
-        cand_xy = jnp.broadcast_to(g_xy[None], (obs.shape[0], m_cap, 2))
-        cand_idx = jnp.broadcast_to(g_idx[None], (obs.shape[0], m_cap))
-        cand_mag = jnp.broadcast_to(g_row_mag[None], (obs.shape[0], m_cap))
+        start = jnp.zeros(obs.shape[0], jnp.int32)
+        cand = jnp.broadcast_to(row[None], (obs.shape[0], m_cap, 3))
         certified = jnp.bool_(True)
     else:
-        lo = jnp.searchsorted(g_xy[:, 0], obs[:, 0] - half)  # [N]
-        pos = lo[:, None] + jnp.arange(strip)[None, :]  # [N, T]
-        inside = pos < m_cap
-        pos = jnp.minimum(pos, m_cap - 1)
-        cand_xy = g_xy[pos]
-        cand_idx = jnp.where(inside, g_idx[pos], -1)
-        cand_mag = g_row_mag[pos]
+        lo = jnp.searchsorted(row[:, 0], obs[:, 0] - half).astype(jnp.int32)  # [N]
+        # each point's strip is one contiguous slice of the row, started early where it would run
+        # past the end (the extra neighbours lie left of X - box/2: outside every box)
+        start = jnp.minimum(lo, m_cap - strip)
+        cand = jax.vmap(lambda i: jax.lax.dynamic_slice_in_dim(row, i, strip))(start)  # [N, T, 3]
         nxt = jnp.minimum(lo + strip, m_cap - 1)
-        ok_pt = (lo + strip >= m_cap) | (g_xy[nxt, 0] > obs[:, 0] + half) | ~valid
+        ok_pt = (lo + strip >= m_cap) | (row[nxt, 0] > obs[:, 0] + half) | ~valid
         certified = jnp.all(ok_pt)
-    g_ok = cand_idx >= 0
-    g_mag = jnp.where(g_ok, cand_mag, jnp.inf)
-    inbox = jnp.all(jnp.abs(obs[:, None, :] - cand_xy) <= half, axis=-1) & g_ok & valid[:, None]
-    m = jnp.argmin(jnp.where(inbox, g_mag, jnp.inf), axis=1)
+    cand_mag = cand[..., 2]
+    inbox = ((jnp.abs(obs[:, None, 0] - cand[..., 0]) <= half)
+             & (jnp.abs(obs[:, None, 1] - cand[..., 1]) <= half) & (cand_mag < jnp.inf) & valid[:, None])
+    m = jnp.argmin(jnp.where(inbox, cand_mag, jnp.inf), axis=1)  # the brightest; ties: the lowest X rank
     hit = jnp.any(inbox, axis=1)
-    labels = jnp.where(hit, jnp.take_along_axis(cand_idx, m[:, None], axis=1)[:, 0], -1)
-    chosen = jnp.take_along_axis(cand_xy, m[:, None, None], axis=1)[:, 0]
+    labels = jnp.where(hit, g_idx[start + m], -1)
+    chosen = jnp.take_along_axis(cand[..., :2], m[:, None, None], axis=1)[:, 0]
     offset = jnp.where(hit, jnp.max(jnp.abs(obs - chosen), axis=-1), jnp.inf)
     return labels, jnp.sum(hit).astype(jnp.int32), certified, offset
 
