@@ -182,22 +182,36 @@ def _skew_rows(u):
     ], axis=-2)
 
 
+def _mat3_apply(v, m):
+    """``v @ m`` for ``v [N, 3]``, ``m [3, 3]`` as elementwise products (a tiny matmul under ``vmap``
+    lowers to a batched dot that costs more than the arithmetic)."""
+    return v[:, 0:1] * m[0] + v[:, 1:2] * m[1] + v[:, 2:3] * m[2]
+
+
 def _gn_step(rot, qn, vn, w, cn, fn, free):
     """One Gauss-Newton step of the ray cost ``sum w |rot^T v - d(f, c)|^2`` in (omega, f, c), where
     ``rot <- rot exp([omega]x)``. Returns the step ``[6]`` (omega, f, cx, cy); ``free [6]`` masks the
     parameters (a frozen one gets 0). The normal matrix is Jacobi-scaled (unit diagonal) before the
     solve; a singular system gives a zero step."""
-    u = vn @ rot  # [N, 3] = rot^T v
+    u = _mat3_apply(vn, rot)  # [N, 3] = rot^T v
     d, nn = _rays(qn, cn, fn)
     e = u - d  # [N, 3]
-    inv_n = _safe_div(1.0, nn)[:, None, None]
-    proj = (jnp.eye(3, dtype=qn.dtype)[None] - d[:, :, None] * d[:, None, :]) * inv_n  # d(ray)/d(raw ray)
-    j_omega = _skew_rows(u)  # d(rot^T v)/d omega
-    j_f = -proj[:, :, 2]  # [N, 3]
-    j_c = proj[:, :, :2]  # d/dc of -d = +proj[:, :, :2]
-    jac = jnp.concatenate([j_omega, j_f[:, :, None], j_c], axis=-1)  # [N, 3, 6]
-    h = jnp.einsum("n,nki,nkj->ij", w, jac, jac)
-    g = jnp.einsum("n,nki,nk->i", w, jac, e)
+    inv_n = _safe_div(1.0, nn)[:, None]
+    # Jacobian columns [N, 3] each: d(rot^T v)/d omega_i = u x e_i (the columns of [u]x), and
+    # d(-ray)/d(f, cx, cy) = -(e_z - d d_z) / n, +(e_x - d d_x) / n, +(e_y - d d_y) / n
+    zero = jnp.zeros_like(u[:, 0])
+    cols = [
+        jnp.stack([zero, u[:, 2], -u[:, 1]], -1),
+        jnp.stack([-u[:, 2], zero, u[:, 0]], -1),
+        jnp.stack([u[:, 1], -u[:, 0], zero], -1),
+        -(jnp.eye(3, dtype=qn.dtype)[2] - d * d[:, 2:3]) * inv_n,
+        (jnp.eye(3, dtype=qn.dtype)[0] - d * d[:, 0:1]) * inv_n,
+        (jnp.eye(3, dtype=qn.dtype)[1] - d * d[:, 1:2]) * inv_n,
+    ]
+    jac = jnp.stack(cols)  # [6, N, 3]
+    wj = jac * w[None, :, None]
+    h = jnp.sum(wj[:, None] * jac[None], axis=(2, 3))
+    g = jnp.sum(wj * e[None], axis=(1, 2))
     scale = jax.lax.rsqrt(jnp.maximum(jnp.diagonal(h), 1e-30))
     hs = h * scale[:, None] * scale[None, :]
     m = free
@@ -215,7 +229,8 @@ def _rotvec_to_matrix(omega):
     a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(ths) / ths)
     b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(ths)) / (ths * ths))
     k = _skew_rows(omega[None])[0]
-    return jnp.eye(3, dtype=omega.dtype) + a * k + b * (k @ k)
+    # [w]x^2 = w w^T - |w|^2 I, written out: a tiny matmul lowers to a batched dot under vmap
+    return jnp.eye(3, dtype=omega.dtype) * (1.0 - b * th2) + a * k + b * (omega[:, None] * omega[None, :])
 
 
 def _orthonormalise(rot):
@@ -257,7 +272,7 @@ def _radec_deg(s):
 
 def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool = False,
                      n_iter: int = N_ITER, min_matches: int = MIN_MATCHES,
-                     min_aspect: float = MIN_ASPECT) -> Attitude:
+                     min_aspect: float = MIN_ASPECT, centre_min_matches: int = 4) -> Attitude:
     """Fit the camera of ONE map (pure ``jnp``, fixed shapes: call it inside ``jit``/``vmap``).
 
     Args:
@@ -307,14 +322,14 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
     qn = (xy - c0) / f0
     free = jnp.array([1.0, 1.0, 1.0, 1.0] + ([1.0, 1.0] if fit_centre else [0.0, 0.0]), dt)
     if fit_centre:  # the centre needs more matches than the rotation and scale
-        free = jnp.where(n_used >= 4, free, free * jnp.array([1, 1, 1, 1, 0, 0], dt))
+        free = jnp.where(n_used >= centre_min_matches, free, free * jnp.array([1, 1, 1, 1, 0, 0], dt))
 
     def body(wahba, carry):
         rot, cn, fn = carry
         if wahba:
             rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
         delta = _gn_step(rot, qn, vn, w, cn, fn, free)
-        rot = _orthonormalise(rot @ _rotvec_to_matrix(delta[:3]))
+        rot = _orthonormalise(_mat3_apply(rot, _rotvec_to_matrix(delta[:3])))
         fn = jnp.clip(fn + delta[3], 0.5, 2.0)  # the similarity scale is good to a few %
         cn = jnp.clip(cn + delta[4:], -1.0, 1.0)  # at most one focal length (45 deg) from the start
         return rot, cn, fn

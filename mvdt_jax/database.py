@@ -20,11 +20,13 @@ from scipy.spatial import cKDTree
 
 from .catalog import Catalog
 from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle_np, double_triangle_np_batch
-from .geometry import fov_radius_tan, gnomonic, standardise, tangent_basis
+from .geometry import fov_radius_tan, gnomonic, sky_cell_centres, standardise, tangent_basis
 
 # Edge-length sums of invalid features sort last: finite so that differences never give inf - inf.
 INVALID_SUM = np.float32(1e30)
 MIN_EDGE_RAD = 1e-9  # a C1 closer than this (a duplicate star) gives no frame
+FIELD_MARGIN = 1.1  # field lists reach this times the FOV's half-diagonal angle beyond any direction
+FIELD_CELLS_PER_RADIUS = 4.0  # a cell's side is about the field radius / this
 PAD_X = np.float32(1e30)  # standardised X of neighbour padding: sorts after every real neighbour
 # Improved mode's one-missing-neighbour views: the neighbour ranks (1 = nearest) that an observed
 # view (its three nearest) shows when catalog neighbour 1, 2 or 3 is absent from the map (outside
@@ -74,7 +76,12 @@ class GuideDatabase:
             feature-major, their columns in ``sum_order[0]`` / ``skip_sum_order`` order, invalid
             ones ``+inf``, so that a window of eqs. 7-9 is one contiguous slice (what the window
             matcher reads instead of ``features``).
-    Static: fov_deg, r_max (tangent units), capacity ``M``, catalog name.
+        field_index ``[6*G*G, F] int32``: for every cube-map cell of the sky
+            (:func:`mvdt_jax.geometry.sky_cell_jnp`, ``G = field_cells``), the catalog indices
+            (ascending, ``-1`` padding) of every star within ``FIELD_MARGIN`` times the FOV's
+            half-diagonal angle of any direction in the cell: the catalog stars a frame whose
+            boresight lies in the cell can hold (improved mode's relabelling reads it).
+    Static: fov_deg, r_max (tangent units), capacity ``M``, catalog name, field_cells ``G``.
     """
 
     ids: jax.Array
@@ -94,15 +101,18 @@ class GuideDatabase:
     skip_aux_xy: jax.Array
     features_by_sum: jax.Array
     skip_features_by_sum: jax.Array
+    field_index: jax.Array
     fov_deg: float
     r_max: float
     capacity: int
     catalog_name: str
+    field_cells: int
 
     _ARRAYS = (
         "ids", "magnitudes", "unit_vectors", "features", "feature_valid", "sum_sorted",
         "sum_order", "nbr_table", "nbr_index", "c1_dist_rad", "skip_features", "skip_valid",
         "skip_sum_sorted", "skip_sum_order", "skip_aux_xy", "features_by_sum", "skip_features_by_sum",
+        "field_index",
     )
     _MATCHING = ("ids", "features_by_sum", "sum_sorted", "sum_order")  # the window matcher's reads
     _VERIFICATION = ("nbr_table", "nbr_index")
@@ -110,7 +120,7 @@ class GuideDatabase:
 
     def tree_flatten(self):
         return tuple(getattr(self, n) for n in self._ARRAYS), (
-            self.fov_deg, self.r_max, self.capacity, self.catalog_name,
+            self.fov_deg, self.r_max, self.capacity, self.catalog_name, self.field_cells,
         )
 
     @classmethod
@@ -176,6 +186,24 @@ def neighbourhoods(unit_vectors: np.ndarray, centres: np.ndarray, r_max: float):
         out_idx.append(idx)
         out_xy.append(xy)
     return out_idx, out_xy
+
+
+def field_lists(unit_vectors: np.ndarray, r_max: float):
+    """``(G, field_index [6*G*G, F])``: per cube-map sky cell, the catalog indices (ascending, -1
+    padded to the longest list ``F``) within ``FIELD_MARGIN * atan(r_max)`` of some direction in it.
+    ``G`` makes a cell's side about ``1 / FIELD_CELLS_PER_RADIUS`` of that radius (host, float64)."""
+    rho = FIELD_MARGIN * np.arctan(r_max)
+    cells = int(np.clip(np.ceil(FIELD_CELLS_PER_RADIUS * (np.pi / 2) / rho), 1, 256))
+    centres, radii = sky_cell_centres(cells)
+    tree = cKDTree(unit_vectors)
+    reach = np.minimum(rho + radii + 1e-6, np.pi)  # 1e-6 rad: float32 rounding of the device's cell
+    hits = [np.sort(np.asarray(h, dtype=np.int64))
+            for h in tree.query_ball_point(centres, 2.0 * np.sin(reach / 2.0))]
+    width = max(1, max(len(h) for h in hits))
+    out = np.full((len(hits), width), -1, dtype=np.int64)
+    for i, h in enumerate(hits):
+        out[i, :len(h)] = h
+    return cells, out
 
 
 def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
@@ -252,6 +280,7 @@ def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
     by_sum = np.where(feature_valid[:, None], features, np.inf)[sum_order[0]].T
     skip_by_sum = np.where(skip_valid[:, None], skip_features, np.inf)[skip_order].T
 
+    field_cells, field_index = field_lists(uv, r_max)
     nbr_mag = np.where(nbr_index >= 0, cat.magnitudes[np.maximum(nbr_index, 0)], np.inf)
     return GuideDatabase(
         ids=jnp.asarray(cat.ids.astype(np.int32)),
@@ -271,8 +300,10 @@ def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,
         skip_aux_xy=jnp.asarray(skip_aux.astype(np.float32)),
         features_by_sum=jnp.asarray(by_sum.astype(np.float32)),
         skip_features_by_sum=jnp.asarray(skip_by_sum.astype(np.float32)),
+        field_index=jnp.asarray(field_index.astype(np.int32)),
         fov_deg=fov_deg,
         r_max=float(r_max),
         capacity=int(capacity),
         catalog_name=cat.name,
+        field_cells=int(field_cells),
     )

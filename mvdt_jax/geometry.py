@@ -112,3 +112,51 @@ def rotation_about_axis(axis, angle_rad) -> np.ndarray:
     a = a / np.linalg.norm(a)
     k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + np.sin(angle_rad) * k + (1 - np.cos(angle_rad)) * (k @ k)
+
+
+def sky_cell_jnp(v, cells: int):
+    """Cube-map cell ``[] int32`` of a direction ``v [3]`` (any length): the face of the largest
+    coordinate (``2 * axis + (negative)``), then a ``cells x cells`` grid in the gnomonic
+    coordinates ``(v[(a+1)%3], v[(a+2)%3]) / |v[a]|`` on ``[-1, 1]^2``; the index is
+    ``(face * cells + iu) * cells + iv``.
+    :func:`sky_cell_centres` gives the cells' geometry on the host."""
+    a = jnp.argmax(jnp.abs(v))
+    va = v[a]
+    den = jnp.maximum(jnp.abs(va), 1e-30)
+    u = v[(a + 1) % 3] / den
+    w = v[(a + 2) % 3] / den
+    iu = jnp.clip(jnp.floor((u + 1.0) * 0.5 * cells), 0, cells - 1).astype(jnp.int32)
+    iw = jnp.clip(jnp.floor((w + 1.0) * 0.5 * cells), 0, cells - 1).astype(jnp.int32)
+    face = 2 * a.astype(jnp.int32) + (va < 0).astype(jnp.int32)
+    return (face * cells + iu) * cells + iw
+
+
+def sky_cell_centres(cells: int):
+    """Host geometry of the :func:`sky_cell_jnp` cells: unit centre directions ``[6*cells^2, 3]`` and
+    each cell's angular radius in radians ``[6*cells^2]`` (the largest angle from its centre to a
+    corner, which bounds every direction in the cell)."""
+    edges = np.linspace(-1.0, 1.0, cells + 1)
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    centres, radii = [], []
+    for face in range(6):
+        a, neg = face // 2, face % 2
+        sign = -1.0 if neg else 1.0
+
+        def direction(u, w, a=a, sign=sign):
+            d = np.zeros(np.broadcast(u, w).shape + (3,))
+            d[..., a] = sign
+            d[..., (a + 1) % 3] = u
+            d[..., (a + 2) % 3] = w
+            return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+        uu, ww = np.meshgrid(mid, mid, indexing="ij")
+        c = direction(uu, ww)  # [cells, cells, 3]
+        r = np.zeros((cells, cells))
+        for du in (0, 1):
+            for dw in (0, 1):
+                cu, cw = np.meshgrid(edges[du:cells + du], edges[dw:cells + dw], indexing="ij")
+                corner = direction(cu, cw)
+                r = np.maximum(r, np.arccos(np.clip(np.sum(c * corner, -1), -1.0, 1.0)))
+        centres.append(c.reshape(-1, 3))
+        radii.append(r.reshape(-1))
+    return np.concatenate(centres), np.concatenate(radii)

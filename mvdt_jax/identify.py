@@ -35,12 +35,16 @@ from jax.sharding import Mesh, PartitionSpec
 from .attitude import fit_attitude_one, project_catalog
 from .database import GuideDatabase
 from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle, nearest_neighbours
-from .geometry import standardise_jnp
+from .geometry import sky_cell_jnp, standardise_jnp
 
 MODES = ("faithful", "improved")
 MATCHERS = ("window", "brute")
 REFERENCE_RULES = ("random", "centre")
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
+# the camera fit frees the optical centre only with this many labelled stars: with fewer (a first fit
+# from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
+# fits by 100s of arcsec and flipped improved mode's accept/reject in ~1 % of maps (docs/ALGORITHM.md §7)
+FIT_CENTRE_MIN_MATCHES = 8
 BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket
 
 _trace_count = 0
@@ -428,16 +432,16 @@ def _fit(xy, labels, centre, db: GuideDatabase, cfg: MVDTConfig):
     v = jnp.where(w[:, None], db.unit_vectors[jnp.maximum(labels, 0)], 0.0)
     if cfg.known_centre:
         return fit_attitude_one(xy, v, w, centre_xy=centre, fit_centre=False)
-    return fit_attitude_one(xy, v, w, fit_centre=cfg.fit_centre)
+    return fit_attitude_one(xy, v, w, fit_centre=cfg.fit_centre, centre_min_matches=FIT_CENTRE_MIN_MATCHES)
 
 
 def relabel(xy, valid, att, db: GuideDatabase, cfg: MVDTConfig):
     """Label every point with the catalog star the fitted camera puts nearest to it (mutual nearest,
     so one-to-one), within ``clip(match_k * rms, floor, cap)`` arcsec. -> guide indices ``[N]``."""
-    n_cand = min(db.n_stars, db.capacity + 32)
-    bore = att.rotation[:, 2]
-    _, cand = jax.lax.top_k(db.unit_vectors @ bore, n_cand)  # catalog stars nearest the boresight
-    pxy, front = project_catalog(att, db.unit_vectors[cand])
+    # the catalog stars of the boresight's sky cell (a precomputed list, not a top-k over the catalog)
+    cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]  # [F], -1 padding
+    pxy, front = project_catalog(att, db.unit_vectors[jnp.maximum(cand, 0)])
+    front = front & (cand >= 0)
     d = jnp.sqrt(jnp.sum((xy[:, None, :] - pxy[None, :, :]) ** 2, axis=-1))
     d = jnp.where(valid[:, None] & front[None, :], d, jnp.inf)
     j = jnp.argmin(d, axis=1)
@@ -555,7 +559,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     def one_chunk(a):
         need = jnp.max(jnp.sum(a[1], axis=1))
         hyp = jax.lax.switch(jnp.searchsorted(size_arr, need), [branch(s) for s in sizes], a)
-        # the camera fit (linear in n, the largest kernel to compile) once, at the full padding
+        # the camera fit (the largest kernel to compile: ~1.7 s here) once, at the full padding; in a
+        # bucket it ran ~25 % faster in improved mode but added ~1.5 s of compile per bucket
         return finish(a[0], a[1], a[3], hyp)
 
     res = jax.lax.map(one_chunk, args)

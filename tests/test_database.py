@@ -96,3 +96,41 @@ def test_skip_table_holds_the_one_missing_neighbour_views(db12):
     ok = np.asarray(db12.skip_valid)[rows]
     np.testing.assert_allclose(np.asarray(db12.skip_features)[rows][ok][:, 6:].sum(1), sums[ok], rtol=1e-5)
     assert db12.nbytes("skip") == db12.describe()["bytes_skip"] > 0
+
+
+def test_neighbour_table_holds_coordinates_and_magnitudes(contest, db12):
+    tab = np.asarray(db12.nbr_table)
+    idx = np.asarray(db12.nbr_index)
+    assert tab.shape == (db12.n_stars, db12.capacity, 3) and tab.dtype == np.float32
+    np.testing.assert_array_equal(tab[..., :2], np.asarray(db12.nbr_xy))
+    real = idx >= 0
+    np.testing.assert_allclose(tab[..., 2][real], contest.magnitudes[idx[real]].astype(np.float32))
+    assert np.all(np.isposinf(tab[..., 2][~real]))
+    assert db12.nbytes("verification") == tab.nbytes + idx.nbytes
+
+
+def test_field_lists_hold_every_star_a_frame_can_see(contest, db12):
+    """Any boresight: the list of the cell the device puts it in holds every catalog star within
+    FIELD_MARGIN x the FOV's half-diagonal angle (what relabelling needs), in ascending order."""
+    import jax
+    import jax.numpy as jnp
+
+    from mvdt_jax.database import FIELD_MARGIN
+    from mvdt_jax.geometry import sky_cell_jnp
+
+    rng = np.random.default_rng(5)
+    dirs = rng.normal(size=(400, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs[:6] = np.vstack([np.eye(3), -np.eye(3)])  # face centres; and cube edges / corners:
+    dirs[6:10] = np.array([[1, 1, 0], [1, -1, 1], [-1, -1, -1], [0, 1, -1]]) / np.sqrt([2, 3, 3, 2])[:, None]
+    cells = np.asarray(jax.vmap(lambda v: sky_cell_jnp(v, db12.field_cells))(jnp.asarray(dirs, jnp.float32)))
+    lists = np.asarray(db12.field_index)
+    assert cells.min() >= 0 and cells.max() < lists.shape[0] == 6 * db12.field_cells ** 2
+    rho = FIELD_MARGIN * np.arctan(db12.r_max)
+    ang = np.arccos(np.clip(dirs @ contest.unit_vectors.T, -1, 1))  # [400, K]
+    for d, c in zip(ang, cells, strict=True):
+        row = lists[c]
+        held = row[row >= 0]
+        assert np.all(np.diff(held) > 0)
+        assert set(np.where(d <= rho)[0]) <= set(held)
+        assert np.all(d[held] <= rho + 2.5 * np.pi / 2 / db12.field_cells)  # and not the whole sky
