@@ -181,11 +181,12 @@ class MVDTConfig:
 
 
 IMPROVED = dict(reference="centre", n_cand=3, one_to_one=True, refine=True, reject=True, skip=True,
-                verify_top=64, chunk=64, buckets=2)
+                verify_top=64, chunk=64, buckets=3)
 """The switches that make ``mode="improved"`` (each can be turned off for an ablation). ``chunk`` and
 ``buckets`` are not switches: ``chunk=64`` is the width the improved results were made with (another
 width can change labels in rare maps: float rounding of the camera fit across vectorisation widths),
-and ``buckets=2`` keeps the compile of the larger improved kernel under 10 s."""
+and ``buckets=3`` (as faithful; labels identical to ``buckets=2`` on ``experiments/ab_labels.py``)
+compiled in 8.6 s at 12° and 16° here, against 7.3 s with 2, and ran 12-21 % faster."""
 
 SVST_SI = MVDTConfig(lam=1, views=1, triangles=1)
 """The paper's single-view single-triangle baseline: triangle {M0, M1, M2} of one random reference."""
