@@ -302,8 +302,12 @@ def _window_search(f, f_ok, table_by_sum, sums, order, edges, window: int, n_can
     l_f = jnp.sum(f[:, edges], axis=-1)
     pos = jnp.searchsorted(sums, l_f)
     lo = jnp.clip(pos - w // 2, 0, k - w)
-    h = jax.vmap(lambda start: jax.lax.dynamic_slice_in_dim(table_by_sum, start, w, axis=1))(lo)  # [Q, C, W]
-    d = jnp.sum(jnp.abs(f[:, :, None] - h), axis=1)  # [Q, W]
+    # eq. 6 accumulated one feature row at a time: each term is a [Q, W] slice that XLA fuses with the
+    # sum (a [Q, C, W] slice first materialised the window: 2.5x slower here)
+    d = jnp.zeros((f.shape[0], w), f.dtype)
+    for c in range(table_by_sum.shape[0]):
+        h_c = jax.vmap(lambda start, row=table_by_sum[c]: jax.lax.dynamic_slice_in_dim(row, start, w))(lo)
+        d = d + jnp.abs(f[:, c:c + 1] - h_c)  # [Q, W]
     if n_cand == 1:  # argmin: the first of equal minima, as top_k would pick
         j = jnp.argmin(d, axis=1)[:, None]
         s = jnp.take_along_axis(d, j, axis=1)
