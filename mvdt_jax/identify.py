@@ -45,7 +45,9 @@ BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memor
 # from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
 # fits by 100s of arcsec and flipped improved mode's accept/reject in ~1 % of maps (docs/ALGORITHM.md §7)
 FIT_CENTRE_MIN_MATCHES = 8
-BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket
+BUCKET_MIN_CHUNKS = 1  # size buckets are used when a device's batch has this many chunks per bucket
+# (2 until session 4: improved mode's 64-map chunks then bucketed only from 512 maps on 2 devices, and
+# the sweep's 250-map batches never)
 
 _trace_count = 0
 
@@ -181,12 +183,12 @@ class MVDTConfig:
 
 
 IMPROVED = dict(reference="centre", n_cand=3, one_to_one=True, refine=True, reject=True, skip=True,
-                verify_top=64, chunk=64, buckets=3)
+                verify_top=64, chunk=64, buckets=2)
 """The switches that make ``mode="improved"`` (each can be turned off for an ablation). ``chunk`` and
 ``buckets`` are not switches: ``chunk=64`` is the width the improved results were made with (another
 width can change labels in rare maps: float rounding of the camera fit across vectorisation widths),
-and ``buckets=3`` (as faithful; labels identical to ``buckets=2`` on ``experiments/ab_labels.py``)
-compiled in 8.6 s at 12° and 16° here, against 7.3 s with 2, and ran 12-21 % faster."""
+and ``buckets=2`` keeps the compile under 10 s (2 XLA devices, 512 sensor frames at 12°: 8.8 s and
+1,670 maps/s; ``buckets=3`` 10.9 s and 1,740-1,880 maps/s, labels identical)."""
 
 SVST_SI = MVDTConfig(lam=1, views=1, triangles=1)
 """The paper's single-view single-triangle baseline: triangle {M0, M1, M2} of one random reference."""
