@@ -287,6 +287,11 @@ def _fmt(v, digits=3):
     return f"{v:.{max(0, digits - 1 - mag)}f}"
 
 
+def _pct(x) -> str:
+    """A percentage for prose: two significant digits below 10, whole numbers above (not 2.2e+02)."""
+    return f"{x:.2g}" if abs(x) < 10 else f"{x:,.0f}"
+
+
 def _table(header, rows) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     for r in rows:
@@ -1776,7 +1781,11 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
         + f"\n**Dominant stage ({mode}): {dom}** ({100 * stage_t[dom] / total:.0f} % of the summed "
         "stage time; "
         f"the whole kernel runs at {100 * tot['fa'] / whole / pf:.2g} % of the matmul FLOP ceiling and "
-        f"{100 * tot['ba'] / whole / pb:.2g} % of the copy bandwidth by the analytic counts).\n"
+        f"{_pct(100 * tot['ba'] / whole / pb)} % of the copy bandwidth by the analytic counts"
+        + ("; above 100 %, the stage reads data that sits in cache -- the database tables are 13-17 MB,"
+           " a chunk's arrays far less -- faster than a DRAM copy: memory bandwidth is not its limit"
+           if tot["ba"] / whole / pb > 1 else "")
+        + ").\n"
     )
     if cfg.figures:
         fname = f"perf_stages_{mode}.png"
@@ -2223,9 +2232,9 @@ def summary(res: Results) -> str:
     for r in sel("limit", "byte_fraction", "whole identify (check=False)"):
         rows.append(
             [
-                f"achieved fraction of the copy bandwidth ({r['mode']}, analytic bytes)",
+                f"achieved fraction of the copy bandwidth ({r['mode']}, analytic bytes; > 100 %: cache)",
                 "–",
-                f"{100 * r['value']:.2g} %",
+                f"{_pct(100 * r['value'])} %",
                 "–",
             ]
         )
