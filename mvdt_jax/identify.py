@@ -45,9 +45,9 @@ BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memor
 # from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
 # fits by 100s of arcsec and flipped improved mode's accept/reject in ~1 % of maps (docs/ALGORITHM.md §7)
 FIT_CENTRE_MIN_MATCHES = 8
-BUCKET_MIN_CHUNKS = 1  # size buckets are used when a device's batch has this many chunks per bucket
-# (2 until session 4: improved mode's 64-map chunks then bucketed only from 512 maps on 2 devices, and
-# the sweep's 250-map batches never)
+BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket,
+BUCKET_MIN_MAPS = 128  # or this many maps and a chunk per bucket (improved mode's 64-map chunks: the
+# sweep's 250-map batches on 2 devices; the chunk rule alone bucketed them only from 512 maps)
 
 _trace_count = 0
 
@@ -532,7 +532,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     masks invalid points and breaks ties by index, so the labels equal the unbucketed ones (the camera
     fit's float32 sums can round differently over a shorter padding, which moves an ill-conditioned
     fit and, in improved mode, rarely a label); points and maps are put back in input order at the
-    end. Batches with fewer than ``BUCKET_MIN_CHUNKS * buckets`` chunks per device use one kernel."""
+    end. Batches with fewer than ``BUCKET_MIN_CHUNKS * buckets`` chunks per device use one kernel,
+    unless they hold ``BUCKET_MIN_MAPS`` maps and at least ``buckets`` chunks."""
     b, n = xy.shape[:2]
     chunk = min(cfg.chunk, b)
     one = partial(_identify_one, db=db, cfg=cfg)
@@ -541,7 +542,9 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     else:
         draws = jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
     # each bucket's kernel costs a compile; it pays only with several chunks per bucket to run
-    sizes = size_buckets(n, cfg.buckets) if b // chunk >= BUCKET_MIN_CHUNKS * cfg.buckets else (n,)
+    n_chunks = b // chunk
+    use = n_chunks >= BUCKET_MIN_CHUNKS * cfg.buckets or (b >= BUCKET_MIN_MAPS and n_chunks >= cfg.buckets)
+    sizes = size_buckets(n, cfg.buckets) if use else (n,)
     if len(sizes) == 1:
         return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
     point_order = jnp.argsort(~valid, axis=1, stable=True)  # [B, N]: valid points first, order kept

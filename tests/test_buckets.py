@@ -98,6 +98,23 @@ def test_small_batches_use_one_kernel(db12, ragged):
     assert 3 in counts(cfg.chunk * n_chunks)  # the switch over the three size buckets
 
 
+def test_large_batches_of_few_big_chunks_use_buckets(db12, ragged):
+    """BUCKET_MIN_MAPS maps in as few as ``buckets`` chunks (improved mode's 64-map chunks) bucket,
+    far below ``BUCKET_MIN_CHUNKS * buckets`` chunks; fewer chunks than buckets do not."""
+    cfg = idm.make_config(None, "improved", buckets=3)  # a 3-way switch: no other cond has 3 branches
+    b = cfg.chunk * cfg.buckets
+    assert idm.BUCKET_MIN_MAPS <= b < cfg.chunk * idm.BUCKET_MIN_CHUNKS * cfg.buckets
+    xy, valid = (np.tile(a, (-(-b // len(a)),) + (1,) * (a.ndim - 1)) for a in ragged)
+
+    def counts(m):
+        return _cond_branch_counts(jax.make_jaxpr(lambda x, v: idm._map_chunks(
+            db12, x, v, jax.random.split(jax.random.PRNGKey(0), m), jax.numpy.zeros((m, 3)), cfg))(
+            xy[:m], valid[:m]))
+
+    assert 3 in counts(b)
+    assert 3 not in counts(b - cfg.chunk)
+
+
 def test_sum_ordered_tables(db12):
     order = np.asarray(db12.sum_order[0])
     feats, ok = np.asarray(db12.features), np.asarray(db12.feature_valid)
