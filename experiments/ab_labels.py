@@ -53,6 +53,9 @@ def run(out: Path, n_maps: int = 1024):
 
 
 def compare(a_path: Path, b_path: Path):
+    for path in (a_path, b_path):
+        if not Path(path).is_file():
+            raise SystemExit(f"{path}: no such file (make it: python experiments/ab_labels.py run {path})")
     a, b = np.load(a_path), np.load(b_path)
     names = sorted({k.rsplit(".", 1)[0] for k in a.files if k.endswith(".labels")})
     tot = np.zeros(4, dtype=np.int64)

@@ -13,6 +13,7 @@ moved by 15-30 % here, paired ratios by a few %. Compare labels with ``experimen
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import math
 import shutil
@@ -29,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def load_versions(checkouts):
     tmp = Path(tempfile.mkdtemp(prefix="mvdt_ab_"))
+    atexit.register(shutil.rmtree, tmp, True)
     mods = []
     for i, c in enumerate(checkouts):
         src = Path(c) / "mvdt_jax"
@@ -46,6 +48,8 @@ def parse_variant(text: str):
     mode, *rest = text.split()
     kw = {}
     for item in rest:
+        if "=" not in item:
+            raise SystemExit(f"--mode {text!r}: options are key=value (e.g. buckets=1), got {item!r}")
         k, v = item.split("=", 1)
         kw[k] = None if v == "N" else int(v) if v.lstrip("-").isdigit() else float(v)
     return mode, kw

@@ -43,7 +43,7 @@ REFERENCE_RULES = ("random", "centre")
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
 # the camera fit frees the optical centre only with this many labelled stars: with fewer (a first fit
 # from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
-# fits by 100s of arcsec and flipped improved mode's accept/reject in ~1 % of maps (docs/ALGORITHM.md §7)
+# fits by 100s of arcsec and flipped improved mode's accept/reject in ~1 % of maps (docs/ALGORITHM.md §9)
 FIT_CENTRE_MIN_MATCHES = 8
 BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket,
 BUCKET_MIN_MAPS = 128  # or this many maps and a chunk per bucket (improved mode's 64-map chunks: the
