@@ -23,6 +23,7 @@ Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, tr
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from functools import partial
 from typing import NamedTuple
@@ -48,6 +49,9 @@ FIT_CENTRE_MIN_MATCHES = 8
 BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket,
 BUCKET_MIN_MAPS = 128  # or this many maps and a chunk per bucket (improved mode's 64-map chunks: the
 # sweep's 250-map batches on 2 devices; the chunk rule alone bucketed them only from 512 maps)
+
+SUB_CHUNK_FROM = 32  # size buckets above this padding run their hypotheses in sub-chunks
+SUB_CHUNK_AREA = 4 * 64 * 64  # of this many maps * padding^2 (hypothesis_sub_chunk)
 
 _trace_count = 0
 
@@ -521,6 +525,21 @@ def size_buckets(n: int, buckets: int) -> tuple:
     return tuple(sorted(sizes))
 
 
+def hypothesis_sub_chunk(s: int, chunk: int) -> int:
+    """Maps vectorised at once by the hypothesis kernel of a size bucket at padding ``s``: ``chunk`` up
+    to ``SUB_CHUNK_FROM`` points, then the largest power of two <= ``SUB_CHUNK_AREA / s**2`` that divides
+    ``chunk`` (at least 1). The kernel's intermediates grow as ``s**2`` per map (``2s`` hypotheses, each
+    verified against ``s`` points); past the cache fewer maps at once run faster. On this CPU, 12 deg,
+    s = 64: 680 instead of 900 us per map with 4-8 maps at once instead of 16 (faithful), 650 instead of
+    1,240 with 8 instead of 64 (improved); A/B on 512 sensor frames (experiments/ab_time.py, 2 devices):
+    +29 % at 16 deg in both modes, +5 % / +11 % at 12 deg, labels identical (experiments/ab_labels.py).
+    """
+    if s <= SUB_CHUNK_FROM:
+        return chunk
+    m = max(1, SUB_CHUNK_AREA // (s * s))
+    return math.gcd(chunk, 1 << (m.bit_length() - 1))  # a divisor of chunk
+
+
 def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     """Identify ``[B, N]`` maps in chunks of ``cfg.chunk`` (``B`` a multiple of it, or below it).
 
@@ -528,7 +547,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     ``N`` points), so the maps are sorted by their number of valid points, each map's valid points are
     moved to the front (order kept), and each chunk runs the kernel compiled for the smallest of
     :func:`size_buckets` that holds all its valid points (``lax.switch``: one branch runs) to find
-    its winning hypothesis; the camera fit that follows runs at the full padding. Every step
+    its winning hypothesis (a large bucket's chunk in sub-chunks: :func:`hypothesis_sub_chunk`); the
+    camera fit that follows runs at the full padding. Every step
     masks invalid points and breaks ties by index, so the labels equal the unbucketed ones (the camera
     fit's float32 sums can round differently over a shorter padding, which moves an ill-conditioned
     fit and, in improved mode, rarely a label); points and maps are put back in input order at the
@@ -561,8 +581,14 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
 
     def branch(s):  # the hypotheses at padding s; their labels padded back to n
+        sub = hypothesis_sub_chunk(s, chunk)
+
         def run(a):
-            hyp = hyp_fn(a[0][:, :s], a[1][:, :s], a[2][:, :s])
+            pts = (a[0][:, :s], a[1][:, :s], a[2][:, :s])
+            hyp = hyp_fn(*pts) if sub >= chunk else jax.lax.map(lambda t: hyp_fn(*t), jax.tree_util.tree_map(
+                lambda x: x.reshape((chunk // sub, sub) + x.shape[1:]), pts))
+            if sub < chunk:
+                hyp = jax.tree_util.tree_map(lambda x: x.reshape((chunk,) + x.shape[2:]), hyp)
             return {**hyp, "labels": jnp.pad(hyp["labels"], ((0, 0), (0, n - s)), constant_values=-1)}
         return run
 

@@ -52,8 +52,11 @@ def ragged(db12):
 def test_buckets_give_the_unbucketed_labels(db12, ragged, lam):
     xy, valid = ragged
     assert idm.size_buckets(xy.shape[1], 3) == (24, 40, 72)
-    one = _np(mj.identify(db12, xy, valid, lam=lam, key=3, buckets=1))
-    three = _np(mj.identify(db12, xy, valid, lam=lam, key=3, buckets=3))
+    # chunk=4: 12 chunks, enough to bucket (the default 16 would run one kernel); the 72-point bucket
+    # runs its hypotheses in sub-chunks of 2
+    assert idm.hypothesis_sub_chunk(72, 4) == 2 and idm.hypothesis_sub_chunk(40, 4) == 4
+    one = _np(mj.identify(db12, xy, valid, lam=lam, key=3, buckets=1, chunk=4))
+    three = _np(mj.identify(db12, xy, valid, lam=lam, key=3, buckets=3, chunk=4))
     for field in EXACT_FIELDS:
         np.testing.assert_array_equal(getattr(three, field), getattr(one, field), err_msg=field)
     assert np.all(three.labels[~valid] == -1)
@@ -65,11 +68,19 @@ def test_buckets_give_the_unbucketed_labels(db12, ragged, lam):
 
 def test_bucketed_batch_equals_single_maps(db12, ragged):
     xy, valid = ragged
-    batch = _np(mj.identify(db12, xy, valid, buckets=3))
+    batch = _np(mj.identify(db12, xy, valid, buckets=3, chunk=4))
     for b in (0, 7, 20):
         one = _np(mj.identify(db12, xy[b], valid[b]))
         np.testing.assert_array_equal(one.labels, batch.labels[b])
         assert one.ref_index == batch.ref_index[b]
+
+
+@pytest.mark.parametrize("s, chunk, expected", [(16, 16, 16), (32, 16, 16), (32, 64, 64), (40, 16, 8),
+                                                 (64, 16, 4), (64, 64, 4), (96, 16, 1), (64, 12, 4),
+                                                 (64, 6, 2), (200, 16, 1)])
+def test_hypothesis_sub_chunk(s, chunk, expected):
+    assert idm.hypothesis_sub_chunk(s, chunk) == expected
+    assert chunk % expected == 0
 
 
 def _cond_branch_counts(jaxpr) -> list:
