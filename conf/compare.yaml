@@ -19,7 +19,7 @@ batch_size: 250            # maps per identify call
 latency_repeats: 5         # single-map calls (after one warm-up) on the clean cell; 0 = skip
 peer_orders: [random, brightest]
 catalog: contest2019
-compilation_cache: /tmp/mvdt_jax_jit_cache  # persistent JAX compilation cache
+compilation_cache: auto    # JAX's persistent compilation cache: auto ($MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/xla), a folder, or null
 seed: 0                    # cell (sigma, phi) maps: fold_in(fold_in(PRNGKey(seed), sigma), phi) (as the sweep)
 force: false
 report_only: false         # true: only rewrite the compare tables and figure from records

@@ -24,6 +24,7 @@ report: true         # regenerate results tables and figures at the end
 progress: true       # tqdm progress bar over cells
 results_dir: results                         # relative paths are taken from the repository root
 records_dir: ${results_dir}/records/sweep    # one JSON record per cell
+compilation_cache: auto  # JAX's persistent compilation cache: auto ($MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/xla), a folder, or null (off)
 
 hydra:
   run:

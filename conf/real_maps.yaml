@@ -25,6 +25,7 @@ seed: 0
 y_down: true           # the contest maps' y axis points down (SPEC "Parity")
 fit_centre: false      # false: optical centre at (W/2, W/2)
 repeats: 2             # solve each map this many times; time_s is the last (warm) one
+compilation_cache: auto   # JAX's persistent compilation cache: auto ($MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/xla), a folder, or null
 figures: true          # <map>.png like the paper's Figs. 10-13 (first mode)
 peer: tetra3rs         # tetra3rs | none: independent solver for the agreement check
 peer_catalog: hipparcos   # tetra3rs's catalog: hipparcos (HIP ids, mapped to contest ids) or contest2019

@@ -329,13 +329,13 @@ def _finished(rec) -> bool:
 
 def run_compare(cfg: DictConfig) -> list[dict]:
     s = validate(cfg)
-    import jax
+    from mvdt_jax import compile_cache
 
     # a persistent compilation cache: a re-run (or a resumed run) skips most compilations
-    jax.config.update(
-        "jax_compilation_cache_dir", str(cfg.get("compilation_cache", "/tmp/mvdt_jax_jit_cache"))
-    )
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    try:
+        compile_cache.enable(compile_cache.resolve(cfg.get("compilation_cache", "auto")))
+    except ValueError as exc:
+        raise CompareError(f"invalid {exc}") from exc
     out = []
     for fov in s.fovs:
         for protocol in s.protocols:

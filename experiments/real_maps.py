@@ -816,7 +816,13 @@ def check_config(cfg: dict) -> dict:
         lam = None
     elif not (isinstance(lam, int) and lam >= 1):
         raise RealMapsError(f"invalid lambda={lam!r}: allowed values are N or an integer >= 1")
-    cfg.update(maps=maps, modes=modes, frames=frames, **{"lambda": lam})
+    from mvdt_jax import compile_cache
+
+    try:
+        cache = compile_cache.resolve(cfg.get("compilation_cache", "auto"))
+    except ValueError as exc:
+        raise RealMapsError(f"invalid {exc}") from exc
+    cfg.update(maps=maps, modes=modes, frames=frames, compilation_cache=cache, **{"lambda": lam})
     return cfg
 
 
@@ -835,6 +841,9 @@ def run_real_maps(cfg: dict) -> list[dict]:
 
     import mvdt_jax
     from experiments.sweep import library_source
+    from mvdt_jax import compile_cache
+
+    compile_cache.enable(cfg["compilation_cache"])  # a re-run loads the compiled kernels
 
     peer_dbs, hip_map = {}, None
     env = {**environment(), **library_source(mvdt_jax)}
@@ -898,7 +907,7 @@ def run_real_maps(cfg: dict) -> list[dict]:
     write_summary(out_dir, recs, modes, cfg, env)
     doc = {
         "experiment": "real_maps",
-        "config": _jsonable({k: v for k, v in cfg.items()}),
+        "config": _jsonable({k: v for k, v in cfg.items() if k != "compilation_cache"}),
         "environment": env,
         "maps": [_jsonable(r) for r in recs],
     }

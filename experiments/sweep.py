@@ -121,6 +121,13 @@ def check_value(key: str, value):
         if not isinstance(value, bool):
             raise _bad(key, value, "true | false")
         return value
+    if key == "compilation_cache":
+        from mvdt_jax import compile_cache
+
+        try:
+            return compile_cache.resolve(value)
+        except ValueError as exc:
+            raise ConfigError(f"invalid {exc}") from exc
     if key in GROUPS:
         options = group_options(key)
         if value not in options:
@@ -183,6 +190,7 @@ class SweepSettings:
     progress: bool
     results_dir: Path
     records_dir: Path
+    compilation_cache: str | None = None  # folder of JAX's persistent compilation cache (None: off)
     extra: dict = field(default_factory=dict)
 
     @property
@@ -228,6 +236,7 @@ def validate(cfg: DictConfig) -> SweepSettings:
     n_max = check_value("n_max", cfg.get("n_max"))
     for key in ("force", "report", "progress"):
         check_value(key, cfg.get(key, key != "force"))
+    cache = check_value("compilation_cache", _plain(cfg.get("compilation_cache", "auto")))
 
     cat = get("catalog")
     cat_name = cat.get("name") if OmegaConf.is_dict(cat) else cat
@@ -253,7 +262,7 @@ def validate(cfg: DictConfig) -> SweepSettings:
         algorithm_id=alg.id, algorithm=str(alg.get("name", alg.id)), options=options,
         force=bool(cfg.get("force", False)), report=bool(cfg.get("report", True)),
         progress=bool(cfg.get("progress", True)), results_dir=_path(get("results_dir")),
-        records_dir=_path(get("records_dir")),
+        records_dir=_path(get("records_dir")), compilation_cache=cache,
     )
 
 
@@ -397,6 +406,10 @@ def run_sweep(cfg: DictConfig) -> list[dict]:
              s.records_dir)
 
     if todo:
+        # a re-run with the same shapes then loads the compiled kernels (its compile_s is the load)
+        from mvdt_jax import compile_cache
+
+        compile_cache.enable(s.compilation_cache)
         done.update(_run_cells(s, todo, names, label))
     out = [done[c] for c in s.cells]
     if s.report:
@@ -451,6 +464,7 @@ def _run_cells(s: SweepSettings, todo, names, label) -> dict:
                 scale_given=False, db_bytes=matching_bytes(s, db), **metrics, **env,
                 options=s.options, catalog_options=s.catalog_options, db_bytes_all=desc["bytes_all"],
                 db_capacity=desc["capacity"], db_build_s=db_build_s,
+                compilation_cache=s.compilation_cache is not None,
             )
             rec["lambda"] = s.lambda_label
             rec["timestamp"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")

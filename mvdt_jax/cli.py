@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from . import compile_cache
 from .io import CentroidFileError, identification_rows, read_centroids, write_identification_csv
 
 MIN_ATTITUDE_MATCHES = 3  # identified stars needed to fit (and so to check) an attitude
@@ -466,37 +467,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def compilation_cache_dir() -> str | None:
-    """Where the CLI keeps XLA's compiled kernels between runs: ``$MVDT_JAX_CACHE_DIR``, else
-    ``$XDG_CACHE_HOME/mvdt_jax/xla`` (``~/.cache/mvdt_jax/xla``); ``None`` when
-    ``MVDT_JAX_CACHE_DIR`` is empty or ``0`` (off)."""
-    env = os.environ.get("MVDT_JAX_CACHE_DIR")
-    if env is not None:
-        return None if env in ("", "0") else env
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return os.path.join(base, "mvdt_jax", "xla")
-
-
-def _enable_compilation_cache(path: str | None) -> None:
-    """Compiling the identifier takes seconds and a CLI run compiles it anew; JAX's persistent cache
-    lets a second run with the same shapes load it instead. A failure costs only the speed-up, and
-    says so in one line on stderr."""
-    if path is None:
-        return
-    try:
-        os.makedirs(path, exist_ok=True)
-        import jax
-
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    except (OSError, AttributeError, ValueError) as exc:
-        print(f"warning: compiled kernels will not be kept ({path}: {exc}); set MVDT_JAX_CACHE_DIR "
-              "to a writable folder, or 0 to turn this off", file=sys.stderr)
+    """Where the CLI keeps XLA's compiled kernels between runs (:func:`mvdt_jax.compile_cache.default_dir`):
+    ``$MVDT_JAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/mvdt_jax/xla`` (``~/.cache/mvdt_jax/xla``); ``None``
+    when ``MVDT_JAX_CACHE_DIR`` is empty or ``0`` (off)."""
+    return compile_cache.default_dir()
 
 
 def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input / option / output)."""
     args = build_parser().parse_args(argv)
-    _enable_compilation_cache(None if args.no_cache else compilation_cache_dir())
+    compile_cache.enable(None if args.no_cache else compilation_cache_dir())
     try:
         if args.command == "demo":
             return _demo(args)

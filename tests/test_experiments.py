@@ -73,6 +73,7 @@ def test_defaults_and_presets():
 @pytest.mark.parametrize("override, key", [
     ("fov=-1", "fov"), ("lambda=0", "lambda"), ("lambda=foo", "lambda"), ("catalog=foo", "catalog"),
     ("mode=fast", "mode"), ("fov=12,-3", "fov"), ("lambda=N algorithm=svst", "lambda"),
+    ("compilation_cache=[1]", "compilation_cache"),
 ])
 def test_bad_values_stop_with_one_line(tmp_path, override, key):
     r = run_sweep_cli(override.split(), tmp_path, timeout=60)
@@ -104,7 +105,7 @@ def test_validate_in_process():
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
-    r = run_sweep_cli(TINY, out)
+    r = run_sweep_cli([*TINY, f"compilation_cache={out}/xla"], out)
     assert r.returncode == 0, r.stderr[-3000:]
     return out
 
@@ -116,9 +117,11 @@ def test_sweep_writes_records_tables_figures(tiny):
         assert r["experiment"] == "sweep" and r["n_maps"] == 8 and r["lambda"] == "N" and r["fov_deg"] == 12.0
         assert 0 <= r["star_accuracy_lo"] <= r["star_accuracy"] <= r["star_accuracy_hi"] <= 1
         assert r["time_per_map_s"] > 0 and r["compile_s"] >= 0 and r["db_bytes"] > 0
+        assert r["compilation_cache"] is True
         for k in ("jax_version", "numpy_version", "device", "git_commit", "seed", "library_sha1"):
             assert k in r
 
+    assert len(list((tiny / "xla").iterdir())) > 0  # the compiled kernels were kept for a re-run
     t1 = pd.read_csv(tiny / "tables" / "table1_fov12.csv")
     ours = t1[t1["algorithm"] == "MVDT-SI faithful λ=N"].iloc[0]
     assert ours["n_maps"] == 8 and 0 <= ours["star_accuracy_pct"] <= 100
