@@ -5,7 +5,8 @@
 
 Each checkout's ``mvdt_jax`` is copied under a private name (``mvdt_ab0``, ``mvdt_ab1``; the package
 uses relative imports only), both build their database and identify the same 512 sensor-protocol frames
-(1024 px, 0.5 px noise, padded to the largest frame rounded up to 8), compiled first, then timed in
+(1024 px, 0.5 px noise; ``--protocol paper``: paper-protocol maps; padded to the largest frame rounded
+up to 8), compiled first, then timed in
 alternation; the speed ratio is the median of the paired ratios. On a shared machine sequential runs
 moved by 15-30 % here, paired ratios by a few %. Compare labels with ``experiments/ab_labels.py``.
 """
@@ -61,6 +62,8 @@ def main(argv=None):
     p.add_argument("new", type=Path, nargs="?", default=ROOT)
     p.add_argument("--fov", type=float, default=12.0)
     p.add_argument("--maps", type=int, default=512)
+    p.add_argument("--protocol", choices=("sensor", "paper"), default="sensor",
+                   help="sensor frames (1024 px, 0.5 px noise; default) or the paper's protocol")
     p.add_argument("--pairs", type=int, default=12)
     p.add_argument("--mode", action="append", help='"faithful" (default), "improved", "improved buckets=1"')
     args = p.parse_args(argv)
@@ -69,17 +72,17 @@ def main(argv=None):
     old, new = load_versions([args.old, args.new])
     cat = old.load_catalog()
     dbs = [m.build_database(cat, args.fov) for m in (old, new)]
-    sim = old.simulate(dbs[0], 1000, args.maps, protocol="sensor", sigma=0, phi=0, width_px=1024,
-                       noise_px=0.5)
+    sensor = dict(width_px=1024, noise_px=0.5) if args.protocol == "sensor" else {}
+    sim = old.simulate(dbs[0], 1000, args.maps, protocol=args.protocol, sigma=0, phi=0, **sensor)
     xy, valid = np.asarray(sim.xy), np.asarray(sim.valid)
     n = min(xy.shape[1], max(8, 8 * math.ceil(int(valid.sum(1).max()) / 8)))
     xy, valid = xy[:, :n], valid[:, :n]
-    print(f"A = {args.old}, B = {args.new}; {args.maps} sensor frames at {args.fov:g} deg, N = {n}, "
+    print(f"A = {args.old}, B = {args.new}; {args.maps} {args.protocol} maps at {args.fov:g} deg, N = {n}, "
           f"{jax.local_device_count()} device(s)")
     for text in args.mode or ["faithful"]:
         mode, kw = parse_variant(text)
-        calls = [lambda m=m, db=db, mode=mode, kw=kw: m.identify(db, xy, valid, mode=mode, key=0, y_down=True,
-                                                                 **kw)
+        calls = [lambda m=m, db=db, mode=mode, kw=kw: m.identify(db, xy, valid, mode=mode, key=0,
+                                                                 y_down=sim.y_down, **kw)
                  for m, db in zip((old, new), dbs, strict=True)]
         for c in calls:
             jax.block_until_ready(c())

@@ -753,13 +753,26 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
     pad = per_dev * n_dev - b
     xy, valid = jnp.asarray(xy), jnp.asarray(valid)
     if pad:
-        xy = jnp.concatenate([xy, jnp.zeros((pad,) + xy.shape[1:], xy.dtype)])
-        valid = jnp.concatenate([valid, jnp.zeros((pad,) + valid.shape[1:], bool)])
-        keys = jnp.concatenate([keys, jnp.zeros((pad,) + keys.shape[1:], keys.dtype)])
+        xy, valid, keys = _pad_batch(xy, valid, keys, pad)
         centres = np.concatenate([centres, np.zeros((pad, 3), np.float32)])
     res = _identify_batch(db, xy, valid, keys, jnp.asarray(centres), cfg, n_devices=n_dev)
-    if pad:
-        res = jax.tree_util.tree_map(lambda a: a[:b], res)
-    if single:
-        res = jax.tree_util.tree_map(lambda a: a[0], res)
+    if pad or single:
+        res = _trim_batch(res, b, single)
     return res
+
+
+# padding and trimming as one small compiled program each (eagerly, each of the 3 + 18 array operations
+# compiled for every new batch size: 0.5-0.7 s of a first call here)
+@partial(jax.jit, static_argnames=("pad",))
+def _pad_batch(xy, valid, keys, pad: int):
+    """``pad`` empty maps appended: ``xy [B, N, 2]``, ``valid [B, N]``, ``keys [B, ...]`` (the first
+    key repeated: empty maps draw nothing)."""
+    return (jnp.concatenate([xy, jnp.zeros((pad,) + xy.shape[1:], xy.dtype)]),
+            jnp.concatenate([valid, jnp.zeros((pad,) + valid.shape[1:], bool)]),
+            jnp.concatenate([keys, jnp.broadcast_to(keys[:1], (pad,) + keys.shape[1:])]))
+
+
+@partial(jax.jit, static_argnames=("b", "single"))
+def _trim_batch(res, b: int, single: bool):
+    """The first ``b`` maps of every field (the padding dropped); ``single``: the one map's fields."""
+    return jax.tree_util.tree_map(lambda a: a[0] if single else a[:b], res)
