@@ -337,9 +337,16 @@ def run_compare(cfg: DictConfig) -> list[dict]:
     except ValueError as exc:
         raise CompareError(f"invalid {exc}") from exc
     out = []
+    import jax
+
     for fov in s.fovs:
         for protocol in s.protocols:
             out += _run_block(s, fov, protocol)
+            # every compiled kernel holds a few memory mappings; the whole grid's kernels in one process
+            # passed Linux's 65,530 per process (vm.max_map_count) and XLA crashed with "LLVM compilation
+            # error: Cannot allocate memory" in the 4th block (session 5). A block's kernels are not
+            # needed by the next one (other FOV or sizes); the persistent cache still has them.
+            jax.clear_caches()
     if s.report:  # the report writes the comparison's outputs too (write_outputs)
         from experiments import report
 
