@@ -329,6 +329,8 @@ def _finished(rec) -> bool:
 
 def run_compare(cfg: DictConfig) -> list[dict]:
     s = validate(cfg)
+    import jax
+
     from mvdt_jax import compile_cache
 
     # a persistent compilation cache: a re-run (or a resumed run) skips most compilations
@@ -337,8 +339,6 @@ def run_compare(cfg: DictConfig) -> list[dict]:
     except ValueError as exc:
         raise CompareError(f"invalid {exc}") from exc
     out = []
-    import jax
-
     for fov in s.fovs:
         for protocol in s.protocols:
             out += _run_block(s, fov, protocol)

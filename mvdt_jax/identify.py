@@ -531,8 +531,8 @@ def hypothesis_sub_chunk(s: int, chunk: int) -> int:
     ``chunk`` (at least 1). The kernel's intermediates grow as ``s**2`` per map (``2s`` hypotheses, each
     verified against ``s`` points); past the cache fewer maps at once run faster. On this CPU, 12 deg,
     s = 64: 680 instead of 900 us per map with 4-8 maps at once instead of 16 (faithful), 650 instead of
-    1,240 with 8 instead of 64 (improved); A/B on 512 sensor frames (experiments/ab_time.py, 2 devices):
-    +29 % at 16 deg in both modes, +5 % / +11 % at 12 deg, labels identical (experiments/ab_labels.py).
+    1,240 with 8 instead of 64 (improved). The A/B measurements behind the area are in docs/ALGORITHM.md
+    §11; labels are identical (experiments/ab_labels.py).
     """
     if s <= SUB_CHUNK_FROM:
         return chunk
@@ -577,7 +577,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     args = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]), args)
     size_arr = jnp.array(sizes)
 
-    hyp_fn = jax.vmap(partial(_hypotheses, db=db, cfg=cfg))
+    hyp_one = partial(_hypotheses, db=db, cfg=cfg)
+    hyp_fn = jax.vmap(hyp_one)
     finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
 
     def branch(s):  # the hypotheses at padding s; their labels padded back to n
@@ -585,10 +586,7 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
 
         def run(a):
             pts = (a[0][:, :s], a[1][:, :s], a[2][:, :s])
-            hyp = hyp_fn(*pts) if sub >= chunk else jax.lax.map(lambda t: hyp_fn(*t), jax.tree_util.tree_map(
-                lambda x: x.reshape((chunk // sub, sub) + x.shape[1:]), pts))
-            if sub < chunk:
-                hyp = jax.tree_util.tree_map(lambda x: x.reshape((chunk,) + x.shape[2:]), hyp)
+            hyp = hyp_fn(*pts) if sub >= chunk else jax.lax.map(lambda t: hyp_one(*t), pts, batch_size=sub)
             return {**hyp, "labels": jnp.pad(hyp["labels"], ((0, 0), (0, n - s)), constant_values=-1)}
         return run
 
