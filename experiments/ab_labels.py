@@ -41,7 +41,7 @@ def run(out: Path, n_maps: int = 1024):
             xy, valid = np.asarray(maps.xy), np.asarray(maps.valid)
             for mode in MODES:
                 for lam in LAMS:
-                    res = mj.identify(db, xy, valid, lam=lam, mode=mode, key=3, y_down=proto == "sensor")
+                    res = mj.identify(db, xy, valid, lam=lam, mode=mode, key=3)
                     name = f"{fov:g}deg_{proto}_{mode}_lam{'N' if lam is None else lam}"
                     saved[name + ".labels"] = np.asarray(res.labels)
                     saved[name + ".rms"] = np.asarray(res.rms_arcsec)

@@ -73,7 +73,9 @@ def main(argv=None):
     cat = old.load_catalog()
     dbs = [m.build_database(cat, args.fov) for m in (old, new)]
     sensor = dict(width_px=1024, noise_px=0.5) if args.protocol == "sensor" else {}
-    sim = old.simulate(dbs[0], 1000, args.maps, protocol=args.protocol, sigma=0, phi=0, **sensor)
+    # B's frames: physical (SPEC "Parity"), which every version takes as they are (older ones with their
+    # default y_down=False, newer ones with their default parity)
+    sim = new.simulate(dbs[1], 1000, args.maps, protocol=args.protocol, sigma=0, phi=0, **sensor)
     xy, valid = np.asarray(sim.xy), np.asarray(sim.valid)
     n = min(xy.shape[1], max(8, 8 * math.ceil(int(valid.sum(1).max()) / 8)))
     xy, valid = xy[:, :n], valid[:, :n]
@@ -81,8 +83,7 @@ def main(argv=None):
           f"{jax.local_device_count()} device(s)")
     for text in args.mode or ["faithful"]:
         mode, kw = parse_variant(text)
-        calls = [lambda m=m, db=db, mode=mode, kw=kw: m.identify(db, xy, valid, mode=mode, key=0,
-                                                                 y_down=sim.y_down, **kw)
+        calls = [lambda m=m, db=db, mode=mode, kw=kw: m.identify(db, xy, valid, mode=mode, key=0, **kw)
                  for m, db in zip((old, new), dbs, strict=True)]
         for c in calls:
             jax.block_until_ready(c())

@@ -504,19 +504,19 @@ class Bench:
             except ValueError as e:
                 return False, str(e)
 
-    def identify_fn(self, fov, xy, valid, lam, mode="faithful", y_down=False, **kw):
+    def identify_fn(self, fov, xy, valid, lam, mode="faithful", parity="physical", **kw):
         db = self.db(fov)
         mj = self.mj
-        return lambda: mj.identify(db, xy, valid, lam=lam, mode=mode, key=self.cfg.seed, y_down=y_down, **kw)
+        return lambda: mj.identify(db, xy, valid, lam=lam, mode=mode, key=self.cfg.seed, parity=parity, **kw)
 
     def time_identify(
-        self, fov, xy, valid, lam, mode="faithful", y_down=False, label="", repeats=None, **kw
+        self, fov, xy, valid, lam, mode="faithful", parity="physical", label="", repeats=None, **kw
     ) -> dict:
         """Throughput of the public call on host arrays (what a user calls), compile recorded per shape."""
         key = (float(fov), xy.shape[0], xy.shape[1], _lam_str(lam), mode, tuple(sorted(kw.items())))
         fresh = key not in self.compiled
         m = measure(
-            self.identify_fn(fov, xy, valid, lam, mode, y_down, **kw),
+            self.identify_fn(fov, xy, valid, lam, mode, parity, **kw),
             repeats=self.cfg.repeats if repeats is None else repeats,
             target_s=self.cfg.target_s,
             max_repeats=self.cfg.max_repeats,
@@ -698,8 +698,8 @@ def section_peer(bench: Bench):
             fr_bright = t3.frames(xy, valid, truth, brightness=True)
             t3.run_pool(fr_given[: 2 * t3.workers])  # warm the workers (database loaded, code paged in)
         # compile + accuracy of MVDT once, then interleave: MVDT, tetra3rs (given), tetra3rs (brightness)
-        call = bench.identify_fn(fov, xy, valid, None, y_down=True)
-        m = bench.time_identify(fov, xy, valid, None, y_down=True, label="sensor")
+        call = bench.identify_fn(fov, xy, valid, None)
+        m = bench.time_identify(fov, xy, valid, None, label="sensor")
         acc = mj.evaluate(np.asarray(m["out"].labels), truth, valid)
         t_m, t_g, t_b, pc_g, pc_b = list(m["times"]), [], [], [], []
         co_g, co_b, cpu_m, wall_m = [], [], [], []
@@ -854,7 +854,7 @@ def section_peer(bench: Bench):
                 )
         if improved_ok:
             mi = bench.time_identify(
-                fov, xy, valid, None, mode="improved", y_down=True, label="sensor improved"
+                fov, xy, valid, None, mode="improved", label="sensor improved"
             )
             ai = mj.evaluate(np.asarray(mi["out"].labels), truth, valid)
             ri = mi["maps_per_s"]
@@ -915,7 +915,7 @@ def section_peer(bench: Bench):
                 continue
             tag = ", ".join(f"{k}={v}" for k, v in ov.items())
             mo = bench.time_identify(
-                fov, xy, valid, None, mode=ov_mode, y_down=True, label=f"sensor {tag}", **ov
+                fov, xy, valid, None, mode=ov_mode, label=f"sensor {tag}", **ov
             )
             ao = mj.evaluate(np.asarray(mo["out"].labels), truth, valid)
             same = bool(
@@ -970,7 +970,7 @@ def section_peer(bench: Bench):
             )
         # single-frame latency
         if cfg.latency:
-            m1 = bench.time_identify(fov, xy[:1], valid[:1], None, y_down=True, label="latency")
+            m1 = bench.time_identify(fov, xy[:1], valid[:1], None, label="latency")
             res.add(
                 "peer",
                 "MVDT-SI latency",
@@ -1030,7 +1030,7 @@ def section_peer(bench: Bench):
         "## 1. vs the fastest peer: tetra3rs on identical sensor-protocol frames\n\n"
         f'Frames: `mj.simulate(db, key, {cfg.peer_batch}, protocol="sensor", sigma=0, phi=0, '
         f"width_px={cfg.width_px}, noise_px={cfg.noise_px})`, catalog {cfg.catalog}; MVDT-SI gets "
-        "`identify(..., lam=None, y_down=True)` on host arrays (the public call, host checks and "
+        "`identify(..., lam=None)` on host arrays (the public call, host checks and "
         "transfer included); tetra3rs gets the same centroids (centred, FOV given, default solve "
         "settings) on a database generated from the same guide catalog, one process per core. "
         "MVDT-SI and tetra3rs repeats are interleaved; the ratio is the median of paired ratios "
@@ -1288,7 +1288,7 @@ def _child_main(kind: str, args: dict):
     if kind == "memory":
         before = _vm_hwm()
         t = time.perf_counter()
-        jax.block_until_ready(mj.identify(db, xy, valid, lam=None, y_down=True))
+        jax.block_until_ready(mj.identify(db, xy, valid, lam=None))
         wall = time.perf_counter() - t
         peak = _vm_hwm()
         dev = None
@@ -1309,7 +1309,7 @@ def _child_main(kind: str, args: dict):
         out = {"n_devices": n_dev, "devices": [str(d) for d in jax.devices()]}
         labels = {}
         for d in sorted({1, n_dev}):
-            fn = lambda d=d: mj.identify(db, xy, valid, lam=None, y_down=True, devices=d)  # noqa: E731
+            fn = lambda d=d: mj.identify(db, xy, valid, lam=None, devices=d)  # noqa: E731
             m = measure(
                 fn, repeats=args["repeats"], target_s=args["target_s"], max_repeats=args["max_repeats"]
             )
@@ -1571,7 +1571,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     db = bench.db(fov)
     b = cfg.profile_batch
     xy_pub, valid_pub, _ = bench.sensor_maps(fov, b)
-    xy_np = xy_pub * np.array([1.0, -1.0], np.float32)  # y_down, as identify does once at the boundary
+    xy_np = xy_pub  # physical frames: identify takes them as they are
     valid_np = valid_pub
     n = xy_np.shape[1]
     idm = importlib.import_module("mvdt_jax.identify")
@@ -1611,7 +1611,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     xy_d, valid_d = jnp.asarray(xy_np), jnp.asarray(valid_np)
     # buckets=1: one kernel at the padded size N, the shapes the stage functions and counts describe
     m_pub = bench.time_identify(
-        fov, xy_pub, valid_pub, None, mode=mode, y_down=True, label="sensor buckets=1", buckets=1
+        fov, xy_pub, valid_pub, None, mode=mode, label="sensor buckets=1", buckets=1
     )
     m_dev = measure(
         lambda: mj.identify(db, xy_d, valid_d, lam=None, mode=mode, key=cfg.seed, check=False, buckets=1),
@@ -1823,7 +1823,7 @@ def section_scaling(bench: Bench):
                 res.note(f"scaling {sweep}={x}: {note}")
                 pts.append((sweep, x, None, None, 0, note))
                 return None
-        m = bench.time_identify(fov, xy, valid, lam, y_down=True, label=f"scaling {sweep}", repeats=reps)
+        m = bench.time_identify(fov, xy, valid, lam, label=f"scaling {sweep}", repeats=reps)
         common = dict(fov=fov, protocol="sensor", mode="faithful", lam=lam, batch=b, n_max=xy.shape[1])
         res.add(
             "scaling",
@@ -1943,7 +1943,7 @@ def section_devices(bench: Bench):
         labels = {}
         for d in (1, n_local):
             m = measure(
-                lambda d=d: bench.mj.identify(bench.db(fov), xy, valid, lam=None, y_down=True, devices=d),
+                lambda d=d: bench.mj.identify(bench.db(fov), xy, valid, lam=None, devices=d),
                 repeats=cfg.repeats,
                 target_s=cfg.target_s,
                 max_repeats=cfg.max_repeats,

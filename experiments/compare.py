@@ -227,7 +227,7 @@ def record_name(algo: Algo, protocol, catalog, fov, sigma, phi, n_maps, seed, or
 
 
 # ----------------------------------------------------------------------------------------------
-# runners: fn(xy, valid, truth, info, y_down) -> labels [B, N]
+# runners: fn(xy, valid, truth, info, parity) -> labels [B, N]
 
 
 class Runner:
@@ -255,7 +255,7 @@ class Runner:
             return {"scale": np.asarray(info["scale"])[sl]}
         return {"f_px": np.asarray(info["f_px"])[sl], "width_px": SENSOR_WIDTH_PX}
 
-    def __call__(self, xy, valid, truth, info, y_down, order=None):
+    def __call__(self, xy, valid, truth, info, parity, order=None):
         """Labels ``[B, N]`` for the maps; returns (labels, seconds)."""
         import jax
         import jax.numpy as jnp
@@ -286,7 +286,7 @@ class Runner:
                     lam=None,
                     mode=self.algo.mode,
                     key=jax.random.fold_in(key, q),
-                    y_down=y_down,
+                    parity=parity,
                     check=False,
                     **extra,
                 )
@@ -297,7 +297,7 @@ class Runner:
                 self.db,
                 np.asarray(xy),
                 np.asarray(valid),
-                y_down=y_down,
+                parity=parity,
                 **self.scale_kwargs(info, slice(None)),
             )
             labels = np.asarray(res.labels)
@@ -307,7 +307,7 @@ class Runner:
                 np.asarray(xy),
                 np.asarray(valid),
                 width_px=SENSOR_WIDTH_PX,
-                y_down=y_down,
+                parity=parity,
                 order=order,
                 truth=np.asarray(truth),
                 seed=self.seed,
@@ -432,13 +432,13 @@ def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
                 runners[algo.id] = Runner(algo, cat, mdb, protocol, fov, s.batch_size, s.seed)
             run = runners[algo.id]
             n = s.maps_for(algo.id)
-            sub = (xy[:n], valid[:n], truth[:n], {k: v[:n] for k, v in info.items()}, maps.y_down)
+            sub = (xy[:n], valid[:n], truth[:n], {k: v[:n] for k, v in info.items()}, maps.parity)
             wkey = (algo.id, order)
             if wkey not in warm:  # compile (MVDT: the batch shape; baselines: the whole first cell, so
                 # that its bucket and chunk shapes are compiled; later cells add few new shapes)
                 w = min(n, s.batch_size) if algo.kind == "mvdt" else n
                 _, t_w = run(
-                    xy[:w], valid[:w], truth[:w], {k: v[:w] for k, v in info.items()}, maps.y_down, order
+                    xy[:w], valid[:w], truth[:w], {k: v[:w] for k, v in info.items()}, maps.parity, order
                 )
                 warm[wkey] = (t_w, w)
             labels, dt = run(*sub, order=order)
@@ -457,7 +457,7 @@ def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
                 }
                 extra["peer_solve_ms_mean"] = float(np.mean(pr.solve_ms))
             elif sigma == 0 and phi == 0 and s.latency_repeats > 0:
-                one = (xy[:1], valid[:1], truth[:1], {k: v[:1] for k, v in info.items()}, maps.y_down)
+                one = (xy[:1], valid[:1], truth[:1], {k: v[:1] for k, v in info.items()}, maps.parity)
                 run(*one, order=order)  # compile the single-map shape
                 latency = statistics.median(run(*one, order=order)[1] for _ in range(s.latency_repeats))
             identified = (labels >= 0).any(axis=1)

@@ -59,7 +59,7 @@ def main(n_maps: int = 256) -> None:
                 maps.valid,
                 mode="improved",
                 key=0,
-                y_down=maps.y_down,
+                parity=maps.parity,
                 optical_centre=np.array([width / 2, width / 2], np.float32),
                 max_rms_arcsec=max_rms,
             )

@@ -312,20 +312,20 @@ def matching_bytes(s: SweepSettings, db) -> int:
     return int(db.ids.nbytes + feats + db.sum_sorted[1].nbytes + db.sum_order[1].nbytes)
 
 
-def _identify_fn(s: SweepSettings, db, y_down: bool):
+def _identify_fn(s: SweepSettings, db, parity: str):
     """``fn(xy, valid, key) -> Identification`` for the configured algorithm."""
     import mvdt_jax as mj
 
     if s.algorithm_id == "svst":
         config = replace(mj.SVST_SI, **s.options)
-        return lambda xy, valid, key: mj.identify(db, xy, valid, config=config, key=key, y_down=y_down,
+        return lambda xy, valid, key: mj.identify(db, xy, valid, config=config, key=key, parity=parity,
                                                   check=False)
     # sensor frames: the optical axis is the frame centre, known to any real camera (the paper's
     # maps carry no such point: the centre is fitted, or not needed, there)
     centre_px = (SENSOR_WIDTH_PX / 2.0, SENSOR_WIDTH_PX / 2.0)
     extra = {"optical_centre": centre_px} if s.protocol == "sensor" else {}
     options = {k: v for k, v in s.options.items() if k not in DATABASE_OPTIONS}
-    return lambda xy, valid, key: mj.identify(db, xy, valid, lam=s.lam, mode=s.mode, key=key, y_down=y_down,
+    return lambda xy, valid, key: mj.identify(db, xy, valid, lam=s.lam, mode=s.mode, key=key, parity=parity,
                                               check=False, **extra, **options)
 
 
@@ -351,7 +351,7 @@ def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch
     pad = n_batches * bs - s.n_maps  # padding maps have no valid point: all -1, not evaluated
     xy = jnp.pad(maps.xy, ((0, pad), (0, 0), (0, 0)))
     valid = jnp.pad(maps.valid, ((0, pad), (0, 0)))
-    fn = _identify_fn(s, db, maps.y_down)
+    fn = _identify_fn(s, db, maps.parity)
 
     def call(b):
         k = jax.random.fold_in(key_refs, b)

@@ -24,6 +24,7 @@ Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, tr
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, replace
 from functools import partial
 from typing import NamedTuple
@@ -39,6 +40,12 @@ from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle, nearest_
 from .geometry import sky_cell_jnp, standardise_jnp
 
 MODES = ("faithful", "improved")
+# Parity of a point list (SPEC "Parity"): "physical" is a camera image as an image library reads it
+# (x to the right, rows growing downwards, looking out along the boresight) -- a proper rotation of the
+# sky, taken as it is; "mirrored" is its mirror image (the contest2019 maps), flipped once on input;
+# "auto" tries both and keeps, per map, the one that verifies (``Identification.mirrored`` says which).
+PARITIES = ("physical", "mirrored", "auto")
+MIRROR_FLIP = np.array([1.0, -1.0], np.float32)
 MATCHERS = ("window", "brute")
 REFERENCE_RULES = ("random", "centre")
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
@@ -81,8 +88,11 @@ class Identification(NamedTuple):
     :mod:`mvdt_jax.attitude`); the fields below are NaN where it is False:
     quaternion ``[B, 4]`` (camera -> J2000, scalar-last), ra_deg, dec_deg, roll_deg ``[B]`` (the
     boresight and the angle from east to the camera X axis), focal ``[B]`` (input units per radian),
-    centre_xy ``[B, 2]`` (the image point of the boresight, in the input frame -- mirrored when
-    ``y_down``), rms_arcsec ``[B]`` and residual_arcsec ``[B, N]`` (NaN on unlabelled points).
+    centre_xy ``[B, 2]`` (the image point of the boresight, in the input coordinates), rms_arcsec
+    ``[B]`` and residual_arcsec ``[B, N]`` (NaN on unlabelled points);
+    mirrored ``[B] bool``: the solution is of the mirror image of the input (``parity="mirrored"``, or
+    what ``parity="auto"`` kept). Its attitude is then that of a camera whose image, mirrored, is
+    the input: a physical camera cannot have taken such a frame, so never report it as one's pointing.
     """
 
     labels: jax.Array
@@ -103,6 +113,7 @@ class Identification(NamedTuple):
     centre_xy: jax.Array
     rms_arcsec: jax.Array
     residual_arcsec: jax.Array
+    mirrored: jax.Array
 
 
 @dataclass(frozen=True)
@@ -511,6 +522,7 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
         centre_xy=jnp.where(solved, att.centre_xy, nan),
         rms_arcsec=jnp.where(solved, att.rms_arcsec, nan),
         residual_arcsec=jnp.where(solved & (out >= 0), att.residual_arcsec, nan),
+        mirrored=jnp.bool_(False),
     )
 
 
@@ -670,8 +682,9 @@ def make_config(lam=None, mode="faithful", **overrides) -> MVDTConfig:
 
 
 def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: str = "faithful", key=None,
-             *, y_down: bool = False, config: MVDTConfig | None = None, check: bool = True,
-             devices: int | None = None, optical_centre=None, focal=None, **overrides) -> Identification:
+             *, parity: str = "physical", config: MVDTConfig | None = None, check: bool = True,
+             devices: int | None = None, optical_centre=None, focal=None, y_down: bool | None = None,
+             **overrides) -> Identification:
     """Identify star maps with MVDT-SI.
 
     Args:
@@ -682,12 +695,18 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
         mode: ``"faithful"`` (the paper as written).
         key: ``jax.random`` key (or int seed) for the random reference choice when ``N > λ``
             (default seed 0; map ``b`` uses ``split(key, B)[b]``).
-        y_down: the coordinates use the image convention (rows grow downwards); they are mirrored
-            once here into the right-handed frame the method assumes.
+        parity: ``"physical"`` (default): the points are a camera image as an image library reads
+            it (x to the right, y = row growing downwards, looking out along the boresight), or any
+            other right-handed tangent-plane frame (the paper protocol); ``"mirrored"``: their mirror
+            image (the contest2019 maps), flipped once here; ``"auto"``: both are tried and each map
+            keeps the one that verifies (identified first, then more matches, then the smaller
+            residual), ``Identification.mirrored`` says which (SPEC "Parity").
+        y_down: deprecated. ``y_down=True`` meant ``parity="mirrored"`` -- right for the contest maps,
+            wrong for camera images, whose rows also grow downwards; it warns and maps onto ``parity``.
         config: a full :class:`MVDTConfig` (e.g. :data:`SVST_SI`); overrides ``lam``/``mode``.
         check: validate inputs on the host (shape, mask, finiteness) before compiling.
         optical_centre: ``[2]`` or ``[B, 2]`` image point of the optical axis in the input
-            coordinates (e.g. ``(W/2, W/2)`` pixels for a W x W sensor, before any ``y_down`` flip);
+            coordinates (e.g. ``(W/2, H/2)`` pixels for a W x H sensor);
             without it the attitude fit estimates the centre, which a small field determines weakly
             (the boresight direction then follows the fitted centre). Labels hardly depend on it.
         focal: expected focal length in input units per radian (e.g. ``(W/2) / tan(FOV/2)`` pixels),
@@ -702,6 +721,11 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
     """
     cfg = replace(config, **overrides) if config is not None else make_config(lam, mode, **overrides)
     cfg = cfg.validate()
+    parity = resolve_parity(parity, y_down)
+    if parity == "auto":
+        both = [identify(db, xy, valid, config=cfg, key=key, parity=p, check=check, devices=devices,
+                         optical_centre=optical_centre, focal=focal) for p in ("physical", "mirrored")]
+        return choose_parity(*both)
     if check:
         xy, valid, single = check_points(xy, valid)
     else:
@@ -709,8 +733,10 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
         xy = jnp.asarray(xy, jnp.float32)[None] if single else jnp.asarray(xy, jnp.float32)
         valid = (jnp.ones(xy.shape[:2], bool) if valid is None
                  else jnp.asarray(valid, bool).reshape(xy.shape[:2]))
-    flip = np.array([1.0, -1.0], np.float32) if y_down else np.ones(2, np.float32)
-    xy = xy * flip
+    mirrored = parity == "mirrored"
+    flip = MIRROR_FLIP if mirrored else np.ones(2, np.float32)
+    if mirrored:
+        xy = xy * flip
     b, n = xy.shape[0], xy.shape[1]
     if optical_centre is not None:
         centres = np.asarray(optical_centre, np.float32)
@@ -730,7 +756,7 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
     centres = np.concatenate([centres, focals], axis=1)  # [B, 3]: the camera's known parts
     if n == 0 or b == 0:  # nothing to identify: run one empty padded map for the output structure
         res = identify(db, np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), bool), config=cfg, check=False,
-                       devices=1)
+                       devices=1, parity=parity)
         res = jax.tree_util.tree_map(lambda a: jnp.repeat(a, b, axis=0), res)
         res = res._replace(labels=res.labels[:, :n], residual_arcsec=res.residual_arcsec[:, :n])
         return jax.tree_util.tree_map(lambda a: a[0], res) if single else res
@@ -754,9 +780,48 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
         xy, valid, keys = _pad_batch(xy, valid, keys, pad)
         centres = np.concatenate([centres, np.zeros((pad, 3), np.float32)])
     res = _identify_batch(db, xy, valid, keys, jnp.asarray(centres), cfg, n_devices=n_dev)
+    if mirrored:  # the kernel solved the flipped frame: its centre back in input coordinates
+        res = _mark_mirrored(res)
     if pad or single:
         res = _trim_batch(res, b, single)
     return res
+
+
+def resolve_parity(parity: str, y_down: bool | None = None) -> str:
+    """The parity to use: ``parity`` checked, or the deprecated ``y_down`` mapped onto it."""
+    if y_down is not None:
+        warnings.warn("identify(y_down=...) is deprecated: y_down=True mirrored the frame, which is right "
+                      "for the contest2019 maps only (camera images are physical, SPEC 'Parity'); pass "
+                      "parity='mirrored' or parity='physical'", FutureWarning, stacklevel=3)
+        parity = "mirrored" if y_down else "physical"
+    if parity not in PARITIES:
+        raise ValueError(f"parity must be one of {', '.join(PARITIES)}, got {parity!r}")
+    return parity
+
+
+@jax.jit
+def _mark_mirrored(res: Identification) -> Identification:
+    return res._replace(centre_xy=res.centre_xy * jnp.asarray(MIRROR_FLIP),
+                        mirrored=jnp.ones_like(res.mirrored))
+
+
+@jax.jit
+def choose_parity(physical: Identification, mirrored: Identification) -> Identification:
+    """Per map, the better of a physical and a mirrored identification of the same points: the one
+    identified (improved mode's tests passed, or any label in faithful mode), then the one with more
+    labelled points, then the smaller fit residual; the physical one on a tie. Shapes as
+    :class:`Identification` (``[B, ...]`` or one map)."""
+    p_rms = jnp.where(jnp.isfinite(physical.rms_arcsec), physical.rms_arcsec, jnp.inf)
+    m_rms = jnp.where(jnp.isfinite(mirrored.rms_arcsec), mirrored.rms_arcsec, jnp.inf)
+    better = ((mirrored.identified & ~physical.identified)
+              | ((mirrored.identified == physical.identified)
+                 & ((mirrored.n_matched > physical.n_matched)
+                    | ((mirrored.n_matched == physical.n_matched) & (m_rms < p_rms)))))
+
+    def pick(p, m):
+        sel = better.reshape(better.shape + (1,) * (p.ndim - better.ndim))
+        return jnp.where(sel, m, p)
+    return jax.tree_util.tree_map(pick, physical, mirrored)
 
 
 # padding and trimming as one small compiled program each (eagerly, each of the 3 + 18 array operations

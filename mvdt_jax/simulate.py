@@ -4,10 +4,13 @@ Protocols (SPEC "Simulation protocols"):
 - ``paper`` (Section 5.2): centre on a uniformly drawn guide star; the map is every guide star
   within ``r_max`` of it on its tangent plane; scale by U(1, 5); drop ``phi`` random stars; add
   ``sigma`` false stars uniform in the circle of radius ``r_max``; rotate by U(0, 2 pi); shuffle.
-  Coordinates are dimensionless tangent-plane units times the scale, right-handed (``y_down`` False).
-- ``sensor`` (realistic): boresight uniform on the sphere, roll uniform; a square ``fov_deg`` field on
-  a ``width_px`` square pixel grid; pixel coordinates from the top-left corner with y growing
-  downwards (``y_down`` True); Gaussian centroid noise ``noise_px``; stars closer than ``merge_px``
+  Coordinates are dimensionless tangent-plane units times the scale, right-handed (parity
+  ``"physical"``).
+- ``sensor`` (realistic): boresight uniform on the sphere, roll uniform; an ideal pinhole camera of
+  horizontal field ``fov_deg`` on a ``width_px`` x ``height_px`` pixel grid (square by default), the
+  optical axis at the frame centre; pixel coordinates from the top-left corner, x to the right, y
+  growing downwards, looking out along the boresight: a physical camera image (parity
+  ``"physical"``, SPEC "Parity"), not its mirror image; Gaussian centroid noise ``noise_px``; stars closer than ``merge_px``
   merged into the brighter (flux-weighted centroid, the brighter id); ``phi`` missing stars;
   ``sigma`` false stars uniform in the frame.
 
@@ -32,9 +35,10 @@ PROTOCOLS = ("paper", "sensor")
 class StarMaps(NamedTuple):
     """A batch of simulated maps.
 
-    xy ``[B, N, 2] float32``: centroids (paper: tangent units x scale; sensor: pixels, y down);
+    xy ``[B, N, 2] float32``: centroids (paper: tangent units x scale; sensor: pixels, x right, y down);
     valid ``[B, N] bool``; truth ``[B, N] int32``: catalog id, ``-1`` false star (also on padding);
-    y_down: whether ``xy`` is in the image convention (pass it to :func:`mvdt_jax.identify`);
+    parity: ``"physical"`` for both protocols (pass it to :func:`mvdt_jax.identify`; a mirrored data
+    set such as the contest2019 maps says ``"mirrored"``);
     info: per-map ground truth, ``[B]`` / ``[B, 3]`` arrays (paper: ``centre_id``, ``scale``,
     ``rotation_rad``; sensor: ``boresight``, ``roll_rad``, ``f_px``).
     """
@@ -42,7 +46,7 @@ class StarMaps(NamedTuple):
     xy: jax.Array
     valid: jax.Array
     truth: jax.Array
-    y_down: bool
+    parity: str
     info: dict
 
     @property
@@ -112,7 +116,7 @@ def _tangent_basis_jnp(b):
 
 
 def _sensor_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: int, n_cand: int,
-                width_px: int, noise_px: float, merge_px: float):
+                width_px: int, height_px: int, noise_px: float, merge_px: float):
     key_bore, key_roll, key_noise, key_drop, key_false, key_order = jax.random.split(key, 6)
     b = jax.random.normal(key_bore, (3,))
     b = b / jnp.linalg.norm(b)
@@ -124,13 +128,17 @@ def _sensor_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: i
     z = uv @ b
     zs = jnp.where(z > 0, z, 1.0)
     f_px = (width_px / 2.0) / jnp.tan(jnp.deg2rad(db.fov_deg) / 2.0)
+    # camera X = ex (columns), Y = ey (rows, downwards), Z = b: a right-handed frame, so the image is
+    # the sky as a real camera records it (e1/e2 are east/north: north up puts east on the left). The
+    # frame is drawn in (x, height above the bottom edge) and turned into rows at the end: the same
+    # draws as the mirrored frames the committed sensor results were made with, mirrored back
     x = width_px / 2.0 + f_px * (uv @ ex) / zs
-    y = width_px / 2.0 - f_px * (uv @ ey) / zs  # image rows grow downwards
-    inframe = (z > 0) & (x >= 0) & (x < width_px) & (y >= 0) & (y < width_px)
+    up = height_px / 2.0 - f_px * (uv @ ey) / zs
+    inframe = (z > 0) & (x >= 0) & (x < width_px) & (up >= 0) & (up < height_px)
     vals, ci = jax.lax.top_k(jnp.where(inframe, -db.magnitudes, -jnp.inf), n_cand)  # brightest first
     cok = jnp.isfinite(vals)
     overflow = jnp.sum(inframe) > n_cand
-    pos = jnp.stack([x[ci], y[ci]], axis=-1)
+    pos = jnp.stack([x[ci], up[ci]], axis=-1)
     mag = db.magnitudes[ci]
 
     # merge: a star with a brighter star (lower slot) within merge_px is absorbed by the first such
@@ -148,8 +156,9 @@ def _sensor_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: i
     keep = _drop(key_drop, keep, phi)
     truth = jnp.where(keep, db.ids[ci], -1)
 
-    fxy = jax.random.uniform(key_false, (n_false_slots, 2), maxval=float(width_px))
+    fxy = jax.random.uniform(key_false, (n_false_slots, 2)) * jnp.array([width_px, height_px], jnp.float32)
     xy = jnp.concatenate([merged, fxy])
+    xy = jnp.stack([xy[:, 0], height_px - xy[:, 1]], axis=-1)  # height above the bottom -> image row
     valid = jnp.concatenate([keep, jnp.arange(n_false_slots) < sigma])
     truth = jnp.concatenate([truth, jnp.full((n_false_slots,), -1, truth.dtype)])
     xy, valid, truth, overflow2 = _shuffle_compact(key_order, xy, valid, truth, n_max)
@@ -158,14 +167,14 @@ def _sensor_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: i
 
 
 @partial(jax.jit, static_argnames=("protocol", "n_max", "n_false_slots", "n_cand", "width_px",
-                                   "noise_px", "merge_px"))
+                                   "height_px", "noise_px", "merge_px"))
 def _simulate_batch(keys, db, sigma, phi, *, protocol, n_max, n_false_slots, n_cand, width_px,
-                    noise_px, merge_px):
+                    height_px, noise_px, merge_px):
     if protocol == "paper":
         fn = partial(_paper_one, db=db, n_max=n_max, n_false_slots=n_false_slots)
     else:
         fn = partial(_sensor_one, db=db, n_max=n_max, n_false_slots=n_false_slots, n_cand=n_cand,
-                     width_px=width_px, noise_px=noise_px, merge_px=merge_px)
+                     width_px=width_px, height_px=height_px, noise_px=noise_px, merge_px=merge_px)
     return jax.vmap(lambda k: fn(k, sigma=sigma, phi=phi))(keys)
 
 
@@ -176,8 +185,8 @@ def _check_count(name, value):
 
 
 def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper", sigma: int = 0,
-             phi: int = 0, n_max: int | None = None, *, width_px: int = 1024, noise_px: float = 0.5,
-             merge_px: float = 2.0, n_candidates: int | None = None) -> StarMaps:
+             phi: int = 0, n_max: int | None = None, *, width_px: int = 1024, height_px: int | None = None,
+             noise_px: float = 0.5, merge_px: float = 2.0, n_candidates: int | None = None) -> StarMaps:
     """Simulate ``n_maps`` star maps of ``db``'s FOV.
 
     Args:
@@ -186,8 +195,10 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
         protocol: ``"paper"`` or ``"sensor"``; sigma: false stars per map; phi: missing stars per map.
         n_max: static point capacity (default: database capacity + sigma). Keep it fixed across a
             sweep so that :func:`mvdt_jax.identify` compiles once.
-        width_px, noise_px, merge_px, n_candidates: sensor protocol only (``n_candidates``: how many
-            catalog stars a frame may hold before merging; default capacity + 16).
+        width_px, height_px, noise_px, merge_px, n_candidates: sensor protocol only (``fov_deg`` of
+            ``db`` spans the width; ``height_px`` defaults to ``width_px``, and must not exceed it: the
+            database covers a square field; ``n_candidates``: how many catalog stars a frame may hold
+            before merging; default capacity + 16).
     Returns:
         :class:`StarMaps` with ``xy [B, n_max, 2]``, ``valid [B, n_max]``, ``truth [B, n_max]``.
     """
@@ -206,13 +217,18 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
     if protocol == "sensor":
         if not (isinstance(width_px, int | np.integer) and width_px > 0):
             raise ValueError(f"width_px must be a positive integer, got {width_px!r}")
+        if height_px is None:
+            height_px = width_px
+        if not (isinstance(height_px, int | np.integer) and 0 < height_px <= width_px):
+            raise ValueError(f"height_px must be a positive integer <= width_px={width_px}, got {height_px!r}")
         if not (np.isfinite(noise_px) and noise_px >= 0 and np.isfinite(merge_px) and merge_px >= 0):
             raise ValueError("noise_px and merge_px must be finite and >= 0")
     n_cand = int(n_candidates) if n_candidates is not None else min(db.n_stars, db.capacity + 16)
     keys = jax.random.split(_as_key(key), n_maps)
     xy, valid, truth, overflow, info = _simulate_batch(
         keys, db, jnp.int32(sigma), jnp.int32(phi), protocol=protocol, n_max=n_max,
-        n_false_slots=n_max, n_cand=n_cand, width_px=int(width_px), noise_px=float(noise_px),
+        n_false_slots=n_max, n_cand=n_cand, width_px=int(width_px),
+        height_px=int(width_px if height_px is None else height_px), noise_px=float(noise_px),
         merge_px=float(merge_px),
     )
     if bool(jnp.any(overflow)):
@@ -220,4 +236,4 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
             f"{int(jnp.sum(overflow))} of {n_maps} simulated maps hold more points than n_max={n_max} "
             f"(or a sensor frame more than n_candidates={n_cand} catalog stars): raise n_max / n_candidates"
         )
-    return StarMaps(xy=xy, valid=valid, truth=truth, y_down=(protocol == "sensor"), info=info)
+    return StarMaps(xy=xy, valid=valid, truth=truth, parity="physical", info=info)

@@ -217,7 +217,7 @@ def observed_geometry(
     scale=None,
     f_px=None,
     width_px=None,
-    y_down=False,
+    parity="physical",
     fov_deg=None,
     tol=None,
     match_tol=None,
@@ -227,7 +227,8 @@ def observed_geometry(
     Paper protocol: ``scale`` ``[B]`` or scalar (coordinates = tangent-plane units x scale about the
     map centre; the frame is the circle of radius ``r_max(fov_deg)``). Sensor protocol: ``f_px``
     (focal length in pixels, ``[B]`` or scalar) and ``width_px`` (square frame, the boresight at
-    its centre). ``y_down`` mirrors the image convention into the right-handed camera frame.
+    its centre). ``parity``: ``"physical"`` (a camera image, x right and rows down, or a right-handed
+    plane) or ``"mirrored"`` (its mirror image, flipped here; SPEC "Parity").
     ``tol`` defaults to 1e-5 rad (paper) or 2 px / f (sensor); ``match_tol`` to 1.5 x tol.
     """
     xy = np.asarray(xy, dtype=np.float64)
@@ -235,6 +236,9 @@ def observed_geometry(
         xy = xy[None]
     if xy.ndim != 3 or xy.shape[-1] != 2:
         raise ValueError(f"xy must have shape [N, 2] or [B, N, 2], got {xy.shape}")
+    if parity not in ("physical", "mirrored"):
+        raise ValueError(f"parity must be 'physical' or 'mirrored', got {parity!r}")
+    mirrored = parity == "mirrored"
     b, n = xy.shape[:2]
     valid = np.ones((b, n), bool) if valid is None else np.asarray(valid, bool).reshape(b, n)
     if (scale is None) == (f_px is None):
@@ -245,7 +249,7 @@ def observed_geometry(
         f = np.broadcast_to(np.asarray(f_px, np.float64), (b,))[:, None]
         c = float(width_px) / 2.0
         xi = (xy[..., 0] - c) / f
-        eta = (c - xy[..., 1]) / f if y_down else (xy[..., 1] - c) / f
+        eta = (c - xy[..., 1]) / f if mirrored else (xy[..., 1] - c) / f
         half = c / f[:, 0]  # tangent half-width of the square frame
         edge = np.minimum(half[:, None] - np.abs(xi), half[:, None] - np.abs(eta))
         if tol is None:
@@ -253,7 +257,7 @@ def observed_geometry(
     else:
         s = np.broadcast_to(np.asarray(scale, np.float64), (b,))[:, None]
         xi = xy[..., 0] / s
-        eta = (-xy[..., 1] if y_down else xy[..., 1]) / s
+        eta = (-xy[..., 1] if mirrored else xy[..., 1]) / s
         if fov_deg is None:
             raise ValueError("the paper geometry needs fov_deg (the frame is the circle r_max)")
         edge = fov_radius_tan(fov_deg) - np.hypot(xi, eta)

@@ -217,7 +217,7 @@ def identify(
     scale=None,
     f_px=None,
     width_px=None,
-    y_down=False,
+    parity="physical",
     tol=None,
     match_tol=None,
     verify_fraction: float = 0.5,
@@ -234,7 +234,7 @@ def identify(
     Args:
         db: from :func:`build_gmv_database` (same FOV as the maps).
         xy, valid: ``[N, 2]`` / ``[B, N, 2]`` centroids and mask.
-        scale (paper protocol) or f_px + width_px (sensor protocol), y_down: see
+        scale (paper protocol) or f_px + width_px (sensor protocol), parity: see
             :func:`mvdt_jax.baselines.common.observed_geometry`.
         tol, match_tol: pair-distance tolerance and relabel radius in radians (defaults by protocol).
         verify_fraction, min_votes: acceptance of the verification voting.
@@ -252,7 +252,7 @@ def identify(
         scale=scale,
         f_px=f_px,
         width_px=width_px,
-        y_down=y_down,
+        parity=parity,
         fov_deg=db.fov_deg,
         tol=tol,
         match_tol=match_tol,

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..catalog import Catalog
-from .common import PeerResult, cedar_python, frame_orders
+from .common import PeerResult, cedar_python, check_parity, frame_orders
 from .tetra3rs_adapter import _cache_dir
 
 NAME = "cedar-solve"
@@ -70,7 +70,7 @@ def solve(
     valid,
     *,
     width_px: int,
-    y_down: bool = True,
+    parity: str = "physical",
     order: str = "random",
     truth=None,
     seed: int = 0,
@@ -80,15 +80,17 @@ def solve(
     """Solve frames with cedar-solve (one subprocess for the whole batch); see
     :func:`mvdt_jax.peers.tetra3rs_adapter.solve` for ``order``. cedar-solve reads centroids brightest
     first and takes no brightness values, so ``"brightest"`` is the order alone. ``wall_s`` is the
-    batch's wall time (interpreter start and database load included) divided by the maps."""
+    batch's wall time (interpreter start and database load included) divided by the maps.
+    ``parity`` as there: a mirrored frame is flipped into a camera image before cedar-solve sees it."""
     xy = np.asarray(xy, np.float64)
     valid = np.asarray(valid, bool)
     b, n = valid.shape
     orders, _ = frame_orders(valid, order, truth, db.mag_of, seed)
+    check_parity(parity)
     pts = []
     for i in range(b):
         p = xy[i, orders[i]]
-        row = p[:, 1] if y_down else (width_px - p[:, 1])
+        row = (width_px - p[:, 1]) if parity == "mirrored" else p[:, 1]
         pts.append(np.stack([row, p[:, 0]], axis=1))
     offs = np.concatenate([[0], np.cumsum([len(p) for p in pts])]).astype(np.int64)
     with tempfile.TemporaryDirectory() as tmp:

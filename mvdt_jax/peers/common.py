@@ -27,6 +27,12 @@ class PeerResult(NamedTuple):
     status: np.ndarray
 
 
+def check_parity(parity: str) -> None:
+    """Raise ``ValueError`` unless ``parity`` is ``"physical"`` or ``"mirrored"`` (SPEC "Parity")."""
+    if parity not in ("physical", "mirrored"):
+        raise ValueError(f"parity must be 'physical' or 'mirrored', got {parity!r}")
+
+
 def cedar_python() -> Path:
     """The interpreter of cedar-solve's own environment: ``$MVDT_CEDAR_PYTHON`` or ``.venv-cedar``."""
     env = os.environ.get("MVDT_CEDAR_PYTHON")

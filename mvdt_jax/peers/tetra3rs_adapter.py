@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..catalog import Catalog
-from .common import PeerResult, frame_orders
+from .common import PeerResult, check_parity, frame_orders
 
 NAME = "tetra3rs"
 
@@ -90,7 +90,7 @@ def solve(
     valid,
     *,
     width_px: int,
-    y_down: bool = True,
+    parity: str = "physical",
     order: str = "random",
     truth=None,
     seed: int = 0,
@@ -98,6 +98,10 @@ def solve(
     **solve_kwargs,
 ) -> PeerResult:
     """Solve each frame ``xy [B, N, 2]`` (pixels from the top-left corner) with tetra3rs.
+
+    ``parity``: ``"physical"`` (a camera image, rows down: handed over as it is) or ``"mirrored"``
+    (flipped into a camera image first). tetra3rs also solves mirrored frames (with a mirrored
+    attitude), so its success says nothing about parity.
 
     ``order="random"``: the valid centroids in the frame's own (random) order, no brightness.
     ``order="brightest"``: brightest first with a brightness column (flux ``10^(-0.4 m)``); needs
@@ -111,13 +115,14 @@ def solve(
     solve_ms = np.zeros(b)
     wall = np.zeros(b)
     status = np.empty(b, dtype=object)
+    check_parity(parity)
     c = width_px / 2.0
     for i in range(b):
         t0 = time.perf_counter()
         idx = orders[i]
         p = xy[i, idx]
         cx = p[:, 0] - c
-        cy = (p[:, 1] - c) if y_down else (c - p[:, 1])
+        cy = (c - p[:, 1]) if parity == "mirrored" else (p[:, 1] - c)
         arr = (
             np.stack([cx, cy], axis=1)
             if mags[i] is None
