@@ -10,9 +10,9 @@ Protocols (SPEC "Simulation protocols"):
   horizontal field ``fov_deg`` on a ``width_px`` x ``height_px`` pixel grid (square by default), the
   optical axis at the frame centre; pixel coordinates from the top-left corner, x to the right, y
   growing downwards, looking out along the boresight: a physical camera image (parity
-  ``"physical"``, SPEC "Parity"), not its mirror image; Gaussian centroid noise ``noise_px``; stars closer than ``merge_px``
-  merged into the brighter (flux-weighted centroid, the brighter id); ``phi`` missing stars;
-  ``sigma`` false stars uniform in the frame.
+  ``"physical"``, SPEC "Parity"), not its mirror image; Gaussian centroid noise ``noise_px``; stars
+  closer than ``merge_px`` merged into the brighter (flux-weighted centroid, the brighter id); ``phi``
+  missing stars; ``sigma`` false stars uniform in the frame.
 
 Every map is padded to ``n_max`` points, valid points first in random order; a map with more than
 ``n_max`` points raises instead of being truncated.
@@ -220,7 +220,8 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
         if height_px is None:
             height_px = width_px
         if not (isinstance(height_px, int | np.integer) and 0 < height_px <= width_px):
-            raise ValueError(f"height_px must be a positive integer <= width_px={width_px}, got {height_px!r}")
+            raise ValueError(f"height_px must be a positive integer <= width_px={width_px}, "
+                             f"got {height_px!r}")
         if not (np.isfinite(noise_px) and noise_px >= 0 and np.isfinite(merge_px) and merge_px >= 0):
             raise ValueError("noise_px and merge_px must be finite and >= 0")
     n_cand = int(n_candidates) if n_candidates is not None else min(db.n_stars, db.capacity + 16)
