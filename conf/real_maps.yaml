@@ -22,8 +22,7 @@ modes: [improved, faithful]   # the first one gets the figure and the ids column
 catalog: contest2019   # guide catalog for MVDT-SI
 lambda: N              # reference stars: N (all) or an integer
 seed: 0
-y_down: true           # the contest maps' y axis points down (SPEC "Parity")
-fit_centre: false      # false: optical centre at (W/2, W/2)
+fit_centre: false      # false: optical centre at (W/2, W/2); the parity is the data set's (mirrored, mvdt_jax.contest)
 repeats: 2             # solve each map this many times; time_s is the last (warm) one
 compilation_cache: auto   # JAX's persistent compilation cache: auto ($MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/xla), a folder, or null
 figures: true          # <map>.png like the paper's Figs. 10-13 (first mode)

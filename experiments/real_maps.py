@@ -4,9 +4,10 @@
     python experiments/real_maps.py maps=[xingtu01,xingtu03] out_dir=/tmp/real peer=none
 
 The contest maps (``xingtu01..08``, centroids only, no magnitudes, no answer key; FOV and frame size per
-SPEC: 12 deg / 512 px for 01-06, 20 deg / 1024 px for 07-08; y grows downwards) go through the same code
-as ``python -m mvdt_jax identify`` (:func:`mvdt_jax.cli.solve_centroids`). With no answer key, every map
-is checked on its own evidence:
+SPEC: 12 deg / 512 px for 01-06, 20 deg / 1024 px for 07-08; y grows downwards) go through the same
+code as ``python -m mvdt_jax identify`` (:func:`mvdt_jax.solve.solve_centroids`), with the parity, frame
+and optical centre the data set declares (:mod:`mvdt_jax.contest`: a mirrored data set, SPEC "Parity").
+With no answer key, every map is checked on its own evidence:
 
 - **residuals**: the identified catalog stars, projected through the camera fitted to them (optical
   centre at the frame centre, focal length free), must land on the observed centroids; the RMS and the
@@ -66,15 +67,15 @@ def _radec_to_unit(ra_deg, dec_deg):
     return np.stack([np.cos(dec) * np.cos(ra), np.cos(dec) * np.sin(ra), np.sin(dec)], axis=-1)
 
 
-def _rays(att, xy_px, y_down):
+def _rays(att, xy_px, mirrored):
     """Sky unit vectors of pixel points through a fitted camera (``xy_px`` from the top-left corner)."""
     from mvdt_jax.attitude import pixels_to_rays
 
-    flip = np.array([1.0, -1.0]) if y_down else np.array([1.0, 1.0])
+    flip = np.array([1.0, -1.0]) if mirrored else np.array([1.0, 1.0])
     return np.asarray(pixels_to_rays(att, np.asarray(xy_px * flip, np.float32)), np.float64)
 
 
-def _reproject_px(att, cat, labels, xy_px, y_down):
+def _reproject_px(att, cat, labels, xy_px, mirrored):
     """Pixel distance between each labelled point and its catalog star projected through ``att``."""
     from mvdt_jax.attitude import project_catalog
 
@@ -86,18 +87,18 @@ def _reproject_px(att, cat, labels, xy_px, y_down):
     pxy, front = (
         np.asarray(a, np.float64) for a in project_catalog(att, np.asarray(cat.unit_vectors[idx], np.float32))
     )
-    if y_down:
+    if mirrored:
         pxy = pxy * np.array([1.0, -1.0])
     d[use] = np.where(front, np.linalg.norm(pxy - xy_px[use], axis=1), np.inf)
     return d
 
 
-def _field_census(att, cat, width_px, y_down):
+def _field_census(att, cat, width_px, mirrored):
     """Catalog stars whose projection through ``att`` lies inside the frame (ids)."""
     from mvdt_jax.attitude import project_catalog
 
     pxy, front = (np.asarray(a) for a in project_catalog(att, np.asarray(cat.unit_vectors, np.float32)))
-    if y_down:
+    if mirrored:
         pxy = pxy * np.array([1.0, -1.0])
     inside = front & np.all((pxy >= 0) & (pxy <= width_px), axis=1)
     return np.asarray(cat.ids)[inside]
@@ -179,7 +180,7 @@ def load_hip_map(path=None) -> dict[int, int]:
 # ----------------------------------------------------------------------------------------------- tetra3rs
 
 
-def tetra3rs_solve(tdb, xy_px, width_px, fov_deg, y_down, attempts, hip_to_contest=None, census_cat=None):
+def tetra3rs_solve(tdb, xy_px, width_px, fov_deg, attempts, hip_to_contest=None, census_cat=None):
     """Solve one centroid list with tetra3rs (in file order: the maps carry no brightness).
 
     ``attempts``: keyword sets for ``solve_from_centroids``, tried in turn until one solves (the first
@@ -189,7 +190,9 @@ def tetra3rs_solve(tdb, xy_px, width_px, fov_deg, y_down, attempts, hip_to_conte
     ``pixel_to_world`` rays of the centroids and frame corners, and, with ``census_cat``, the stars of
     that catalog its attitude puts inside the frame (``census_in_frame`` ids)."""
     c = width_px / 2.0
-    arr = np.stack([xy_px[:, 0] - c, (xy_px[:, 1] - c) if y_down else (c - xy_px[:, 1])], axis=1)
+    # tetra3rs takes centroids about the centre, rows down; a mirrored map goes over as it is (tetra3rs
+    # solves mirror images too, with parity_flip set), so that the committed comparison stays the same
+    arr = np.stack([xy_px[:, 0] - c, xy_px[:, 1] - c], axis=1)
     n = len(xy_px)
     out = {
         "status": "too_few" if n < 4 else None,
@@ -226,7 +229,7 @@ def tetra3rs_solve(tdb, xy_px, width_px, fov_deg, y_down, attempts, hip_to_conte
         out["contest_ids"][mc] = [hip_to_contest.get(int(h), -2) for h in ids]
     corners = np.array([[0, 0], [width_px, 0], [0, width_px], [width_px, width_px], [c, c]], np.float64)
     pts = np.concatenate([xy_px, corners])
-    px, py = pts[:, 0] - c, (pts[:, 1] - c) if y_down else (c - pts[:, 1])
+    px, py = pts[:, 0] - c, pts[:, 1] - c
     ra, dec = r.pixel_to_world(px, py)
     out.update(
         solved=True,
@@ -243,7 +246,7 @@ def tetra3rs_solve(tdb, xy_px, width_px, fov_deg, y_down, attempts, hip_to_conte
     )
     if census_cat is not None:
         cx, cy = (np.asarray(v, np.float64) for v in r.world_to_pixel(census_cat.ra_deg, census_cat.dec_deg))
-        cy = (cy + c) if y_down else (c - cy)
+        cy = cy + c
         cx = cx + c
         inside = np.isfinite(cx) & np.isfinite(cy)
         inside &= (cx >= 0) & (cx <= width_px) & (cy >= 0) & (cy <= width_px)
@@ -258,12 +261,14 @@ def tetra3rs_solve(tdb, xy_px, width_px, fov_deg, y_down, attempts, hip_to_conte
 
 def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
     """Identify one map in every mode, check it, and return its record (NumPy arrays under ``_arrays``)."""
-    from mvdt_jax.cli import solve_centroids
+    from mvdt_jax.contest import PARITY
     from mvdt_jax.io import read_centroids
+    from mvdt_jax.solve import solve_centroids
 
     point_ids, xy = read_centroids(path)
     fov, width = float(frame["fov"]), int(frame["width_px"])
-    y_down = bool(cfg["y_down"])
+    mirrored = PARITY == "mirrored"
+    centre = None if cfg["fit_centre"] else (width / 2.0, width / 2.0)
     lam = cfg["lambda"]
     rec = {
         "map": name,
@@ -286,9 +291,11 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
                 fov_deg=fov,
                 catalog=cfg["catalog"],
                 width_px=width,
+                height_px=width,
                 lam=lam,
                 mode=mode,
-                y_down=y_down,
+                parity=PARITY,
+                centre_px=centre,
                 seed=int(cfg["seed"]),
                 fit_centre=bool(cfg["fit_centre"]),
                 file=str(path),
@@ -309,13 +316,13 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
         }
         s["identify_identified_flag"] = bool(np.asarray(res.identified))
         labels = sol.labels
-        rp = _reproject_px(sol.att, sol.cat, labels, xy, y_down)
+        rp = _reproject_px(sol.att, sol.cat, labels, xy, mirrored)
         lab = labels >= 0
         s["max_residual_arcsec"] = float(np.nanmax(sol.residual_arcsec)) if lab.any() else None
         s["max_reprojection_px"] = float(np.nanmax(rp)) if lab.any() else None
         s["rms_reprojection_px"] = float(np.sqrt(np.nanmean(rp[lab] ** 2))) if lab.any() else None
         if sol.att is not None:
-            in_field = _field_census(sol.att, sol.cat, width, y_down)
+            in_field = _field_census(sol.att, sol.cat, width, mirrored)
             s["catalog_stars_in_frame"] = int(len(in_field))
             s["catalog_stars_in_frame_observed"] = len(set(in_field.tolist()) & set(labels[lab].tolist()))
         rec["modes"][mode] = s
@@ -339,9 +346,11 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
             fov_deg=fov,
             catalog=cfg["catalog"],
             width_px=width,
+            height_px=width,
             lam=lam,
             mode="improved",
-            y_down=y_down,
+            parity=PARITY,
+            centre_px=centre,
             seed=int(cfg["seed"]),
             fit_centre=bool(cfg["fit_centre"]),
             file=str(path),
@@ -361,7 +370,7 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
     peer = None
     if tdb is not None:
         peer = tetra3rs_solve(
-            tdb, xy, width, fov, y_down, list(cfg["peer_attempts"]), hip_to_contest, census_cat=psol.cat
+            tdb, xy, width, fov, list(cfg["peer_attempts"]), hip_to_contest, census_cat=psol.cat
         )
         pr = {
             k: v
@@ -386,7 +395,7 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
                 "only_peer": int(np.sum((a < 0) & (b != -1))),
             }
             if peer["solved"] and sol.att is not None:
-                ours = _rays(sol.att, np.concatenate([xy, peer["corners_px"]]), y_down)
+                ours = _rays(sol.att, np.concatenate([xy, peer["corners_px"]]), mirrored)
                 sep = _angle_arcsec(ours, peer["rays"])
                 agree["ray_sep_max_arcsec_centroids"] = float(np.max(sep[: len(xy)]))
                 agree["ray_sep_max_arcsec_corners"] = float(np.max(sep[len(xy) : -1]))
@@ -416,7 +425,7 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
         labels_ref, source = np.where(peer["contest_ids"] >= 0, peer["contest_ids"], -1), "tetra3rs"
     if (labels_ref >= 0).any():
         if psol.att is not None:
-            in_frame = _field_census(psol.att, psol.cat, width, y_down)
+            in_frame = _field_census(psol.att, psol.cat, width, mirrored)
         elif peer is not None and "census_in_frame" in peer:
             in_frame = peer["census_in_frame"]
         else:
@@ -889,19 +898,10 @@ def run_real_maps(cfg: dict) -> list[dict]:
             if sol.att is None and peer is not None and peer.get("solved"):
                 plot_with_peer(out_dir / f"{name}.png", rec, modes[0])
             else:
-                from mvdt_jax.cli import plot_identification
+                from mvdt_jax.plot import plot_identification
 
-                plot_identification(
-                    out_dir / f"{name}.png",
-                    a["point_ids"],
-                    a["xy"],
-                    sol.labels,
-                    sol.att,
-                    sol.cat,
-                    rec["width_px"],
-                    bool(cfg["y_down"]),
-                    sol.summary,
-                )
+                plot_identification(out_dir / f"{name}.png", a["point_ids"], a["xy"], sol.labels, sol.summary,
+                                    sol.att, sol.cat)
         recs.append(rec)
 
     write_summary(out_dir, recs, modes, cfg, env)

@@ -6,6 +6,10 @@
     maps = mj.simulate(db, key, n_maps=1024, protocol="paper", sigma=2, phi=2)
     res = mj.identify(db, maps.xy, maps.valid, lam=None, mode="faithful", key=key)
     res.labels  # [B, N] catalog ids, -1 = none
+
+Camera frames (physical parity, SPEC "Parity"): ``mj.extract_centroids(mj.read_image(path))`` finds the
+stars of an image; ``mj.Solver(mj.Camera(fov_deg, width_px, height_px), catalog="hipparcos")`` (or
+:func:`mvdt_jax.solve.solve_frames`) identifies frames and returns attitude and a FITS WCS.
 """
 
 from .catalog import Catalog, load_catalog
@@ -13,11 +17,24 @@ from .database import GuideDatabase, build_database
 from .identify import SVST_SI, Identification, MVDTConfig, identify
 from .metrics import evaluate, map_success, star_accuracy, wilson_interval, wrong_id_rate
 from .simulate import StarMaps, simulate
+from .solve import Camera, Frame, FrameSolution, Solver, solve_frames
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Catalog", "GuideDatabase", "Identification", "MVDTConfig", "SVST_SI", "StarMaps",
-    "build_database", "evaluate", "identify", "load_catalog", "map_success", "simulate",
-    "star_accuracy", "wilson_interval", "wrong_id_rate",
+    "Camera", "Catalog", "Centroids", "Frame", "FrameSolution", "GuideDatabase", "Identification",
+    "MVDTConfig", "SVST_SI", "Solver", "StarMaps", "build_database", "evaluate", "extract_centroids",
+    "identify", "load_catalog", "map_success", "read_image", "simulate", "solve_frames", "star_accuracy",
+    "tan_wcs_header", "wilson_interval", "wrong_id_rate",
 ]
+
+# image and WCS input/output pull in sep and astropy: imported on first use
+_LAZY = {"extract_centroids": "image", "read_image": "image", "Centroids": "image", "tan_wcs_header": "wcs"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'mvdt_jax' has no attribute {name!r}")

@@ -1,43 +1,51 @@
 """Command line: ``python -m mvdt_jax demo | identify`` (see docs/CLI.md).
 
 - ``demo``: simulate maps, identify them, print accuracy and time.
-- ``identify MAP.csv --fov 12``: identify one centroid list (``point_id,x_px,y_px``), fit the camera to
-  the identified stars and report the attitude, the fitted FOV, and per point the catalog id, the J2000
-  direction of its observed ray and the residual to its catalog star.
+- ``identify FILE [FILE ...] --fov 11.4``: identify camera frames -- images (TIFF, PNG, JPEG, FITS; stars
+  found with ``sep``) or centroid lists (``point_id,x_px,y_px[,flux]``) -- fit the camera to the
+  identified stars and report the attitude, the fitted FOV and plate scale, and per point the catalog
+  id, the J2000 direction of its observed ray and the residual to its catalog star; optionally a FITS
+  WCS, the centroids and a figure per frame. Many files (or a glob) are identified in one batch.
 
-Exit status: 0 on success -- also when the map cannot be identified (all ids -1, and a message); 2 for
+Parsing and printing only: the pipeline is :mod:`mvdt_jax.solve` (and :mod:`mvdt_jax.image`).
+
+Exit status: 0 on success -- also when a frame cannot be identified (all ids -1, and a message); 2 for
 a malformed input file, a bad option or an output that cannot be written (one ``error: ...`` line on
-stderr, no traceback).
+stderr per problem, no traceback; with several files the others are still identified).
 """
 
 from __future__ import annotations
 
 import argparse
-import functools
+import glob
 import json
-import math
 import os
+import re
 import sys
 import time
-from typing import NamedTuple
+from pathlib import Path
 
 import numpy as np
 
-from . import compile_cache
-from .io import CentroidFileError, identification_rows, read_centroids, write_identification_csv
+from . import __version__, compile_cache
+from .io import CentroidFileError, identification_rows, read_centroid_table
+from .solve import Camera, Frame, SolveError, guess_frame_size, solve_frames
 
-MIN_ATTITUDE_MATCHES = 3  # identified stars needed to fit (and so to check) an attitude
-WARN_RMS_PX = 3.0  # residual RMS (in pixels) above which the labels are flagged as doubtful
-# Improved mode for one real frame: views that miss up to four of a reference's seven nearest catalog
-# neighbours (real frames lose stars inside the field too), searched more widely. Slower per map than
-# the simulation default, which does not matter for one file.
-SPARSE = {"skip_ranks": 7, "skip_window": 2048, "n_cand": 10}
-MAX_RMS_PX = 3.0  # improved mode's residual limit for a centroid file (in pixels at the centre)
-WARN_FOV_DEVIATION = 0.05  # |fitted FOV / --fov - 1| above which the labels are flagged as doubtful
+IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg", ".bmp", ".gif", ".fits", ".fit", ".fts",
+                  ".fits.gz", ".fit.gz", ".fts.gz")
+FRAME_COMMENT = "# frame_px:"  # first line of a saved centroid file: "# frame_px: W H" (the image size)
 
 
 class CliError(Exception):
     """A user error: printed as one ``error: ...`` line, exit status 2."""
+
+
+def guess_width_px(xy_px) -> int:
+    """Default frame width of a centroid list (:func:`mvdt_jax.solve.guess_frame_size`)."""
+    try:
+        return guess_frame_size(xy_px)[0]
+    except SolveError as exc:
+        raise CliError(str(exc)) from None
 
 
 # --------------------------------------------------------------------------- demo
@@ -57,11 +65,11 @@ def _demo(args) -> int:
                        phi=args.phi)
     lam = None if args.lam in (None, "N") else int(args.lam)
     t0 = time.perf_counter()
-    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, y_down=maps.y_down)
+    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, parity=maps.parity)
     jax.block_until_ready(res.labels)
     t_first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, y_down=maps.y_down)
+    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, parity=maps.parity)
     jax.block_until_ready(res.labels)
     t_run = time.perf_counter() - t0
     m = mj.evaluate(res.labels, maps.truth, maps.valid)
@@ -74,15 +82,7 @@ def _demo(args) -> int:
     return 0
 
 
-# --------------------------------------------------------------------------- identify
-
-
-@functools.lru_cache(maxsize=4)
-def _catalog_and_database(catalog: str, fov_deg: float, skip_ranks: int = 4):
-    import mvdt_jax as mj
-
-    cat = mj.load_catalog(catalog)
-    return cat, mj.build_database(cat, fov_deg=fov_deg, skip_ranks=skip_ranks)
+# --------------------------------------------------------------------------- inputs
 
 
 def _parse_lam(text):
@@ -97,263 +97,169 @@ def _parse_lam(text):
     return lam
 
 
-def guess_width_px(xy_px) -> int:
-    """Default frame width: the power of two nearest (in ratio) to the largest x or y coordinate, for a
-    square frame with the origin at a corner (489 -> 512, 513.7 -> 512, 1000 -> 1024; the boundary
-    between 512 and 1024 is 724). Pass ``--width-px`` when the frame size is known."""
-    m = float(np.max(xy_px))
-    if not m >= 1.0:
-        raise CliError("cannot guess the frame width from the coordinates (none is >= 1): pass --width-px")
-    return int(2 ** round(math.log2(m)))
-
-
-def _pad(n: int) -> int:
-    """Static point capacity for ``n`` points (few distinct shapes -> few compilations)."""
-    return max(16, 1 << (n - 1).bit_length())
-
-
-def _identify_labels(db, xy_px, lam, mode, y_down, seed, centre_px=None, overrides=None):
-    """Run :func:`mvdt_jax.identify` on one padded map.
-
-    ``centre_px``: the optical centre in file pixels (``None``: the identifier estimates it);
-    ``overrides``: :class:`mvdt_jax.identify.MVDTConfig` fields passed on (experiments only).
-    Returns ``(labels [N] int64, result)``."""
-    import mvdt_jax as mj
-
-    n = len(xy_px)
-    cap = _pad(n)
-    xy = np.zeros((cap, 2), np.float32)
-    xy[:n] = xy_px
-    valid = np.arange(cap) < n
-    centre = None if centre_px is None else np.asarray(centre_px, np.float32)
-    res = mj.identify(db, xy, valid, lam=lam, mode=mode, key=seed, y_down=y_down, optical_centre=centre,
-                      **(overrides or {}))
-    labels = np.asarray(res.labels)[:n].astype(np.int64)
-    return labels, res
-
-
-def _solve_attitude(cat, xy_px, labels, width_px, y_down, fit_centre):
-    """Fit the camera to the labelled points. Returns ``(attitude of one map, sky rays [N, 3])``."""
-    import jax
-
-    from .attitude import fit_attitude, pixels_to_rays
-
-    n = len(xy_px)
-    cap = _pad(n)
-    flip = np.array([1.0, -1.0]) if y_down else np.array([1.0, 1.0])
-    xy = np.zeros((1, cap, 2))
-    xy[0, :n] = xy_px * flip
-    idx = cat.index_of(np.maximum(labels, 0))
-    use = (labels >= 0) & (idx >= 0)
-    v = np.zeros((1, cap, 3))
-    v[0, :n][use] = cat.unit_vectors[idx[use]]
-    w = np.zeros((1, cap))
-    w[0, :n] = use
-    centre = np.array([width_px / 2.0, width_px / 2.0]) * flip
-    att = fit_attitude(xy, v, w, width=float(width_px), centre_xy=centre, fit_centre=fit_centre)
-    att = jax.tree_util.tree_map(lambda a: np.asarray(a[0]), att)
-    rays = np.asarray(pixels_to_rays(att, np.asarray(xy[0], np.float32)), np.float64)[:n]
-    att = att._replace(residual_arcsec=att.residual_arcsec[:n])
-    return att, rays
-
-
-def _finite_or_none(x, digits=None):
-    x = float(x)
-    if not math.isfinite(x):
-        return None
-    return round(x, digits) if digits is not None else x
-
-
-class MapSolution(NamedTuple):
-    """One identified (or not) centroid list: ``summary`` (the JSON summary without ``stars``), per point
-    ``labels`` (catalog ids, -1 none), ``ra_deg``/``dec_deg`` (observed rays, NaN when not identified),
-    ``residual_arcsec`` (NaN on unlabelled points), the fitted attitude ``att`` (``None`` when not
-    identified), the catalog ``cat`` and the raw :class:`mvdt_jax.Identification` ``result``."""
-
-    summary: dict
-    labels: np.ndarray
-    ra_deg: np.ndarray
-    dec_deg: np.ndarray
-    residual_arcsec: np.ndarray
-    att: object
-    cat: object
-    result: object
-
-
-def solve_centroids(point_ids, xy_px, *, fov_deg: float, catalog: str = "contest2019", width_px=None,
-                    lam=None, mode: str = "improved", y_down: bool = True, seed: int = 0,
-                    fit_centre: bool = False, file: str = "", overrides=None) -> MapSolution:
-    """Identify one centroid list and fit the camera: what ``identify`` prints, as data.
-
-    ``xy_px [N, 2]``: pixels from the top-left corner; ``width_px``: square frame width (default
-    :func:`guess_width_px`); ``lam``: ``None`` (λ = N) or an integer; the optical centre is assumed at
-    ``(W/2, W/2)`` unless ``fit_centre``; ``overrides``: identifier config fields (e.g.
-    ``{"max_rms_arcsec": 250.0}``), for experiments. Raises :class:`CliError` for a bad option."""
-    from .geometry import unit_to_radec
-
-    if mode not in ("improved", "faithful"):
-        raise CliError(f"--mode must be improved or faithful, got {mode!r}")
-    if not (math.isfinite(fov_deg) and 0 < fov_deg < 90):
-        raise CliError(f"--fov must be a field of view in degrees in (0, 90), got {fov_deg}")
-    if width_px is not None and width_px < 1:
-        raise CliError(f"--width-px must be a positive integer, got {width_px}")
-    xy_px = np.asarray(xy_px, np.float64)
-    width_px = int(width_px) if width_px is not None else guess_width_px(xy_px)
-    n = len(point_ids)
-    notes = []
-    outside = np.sum(np.any((xy_px < 0) | (xy_px > width_px), axis=1))
-    if outside:
-        notes.append(f"{outside} point(s) lie outside the assumed {width_px} x {width_px} px frame")
-
-    t0 = time.perf_counter()
-    try:
-        ranks = SPARSE["skip_ranks"] if mode == "improved" else 4
-        cat, db = _catalog_and_database(catalog, float(fov_deg), ranks)
-    except ImportError as exc:
-        raise CliError(f"catalog {catalog!r} is not available: {exc}") from None
-    centre_px = None if fit_centre else (width_px / 2.0, width_px / 2.0)
-    ov = dict(overrides or {})
-    if mode == "improved":
-        # the user gave the FOV: a solution must have its plate scale (max_focal_error), and the
-        # residual limit is set in pixels (centroids of real frames are often worse than 0.5 px)
-        focal_px = (width_px / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
-        ov.setdefault("max_rms_arcsec", MAX_RMS_PX * 3600.0 * math.degrees(math.atan(1.0 / focal_px)))
-        ov.setdefault("focal", focal_px)
-        for name, value in SPARSE.items():
-            if name != "skip_ranks":
-                ov.setdefault(name, value)
-    labels, res = _identify_labels(db, xy_px, lam, mode, y_down, seed, centre_px, ov)
-
-    n_labelled = int(np.sum(labels >= 0))
-    att = None
-    ra = np.full(n, np.nan)
-    dec = np.full(n, np.nan)
-    resid = np.full(n, np.nan)
-    if n_labelled >= MIN_ATTITUDE_MATCHES:
-        att, rays = _solve_attitude(cat, xy_px, labels, width_px, y_down, fit_centre)
-        if bool(att.ok):
-            ra, dec = unit_to_radec(rays)
-            resid = np.where(labels >= 0, att.residual_arcsec.astype(np.float64), np.nan)
-            message = f"identified {n_labelled} of {n} points"
+def _expand(patterns) -> list:
+    """Input paths in the order given; a pattern with wildcards expands to its sorted matches."""
+    out = []
+    for p in patterns:
+        if any(c in p for c in "*?[") and not Path(p).exists():
+            hits = sorted(glob.glob(p))
+            if not hits:
+                raise CliError(f"{p}: no file matches")
+            out += hits
         else:
-            message = (f"map not identified: the {n_labelled} matched stars give no usable attitude "
-                       "(degenerate geometry)")
-            att = None
-    elif n_labelled == 0 and mode == "improved":
-        message = ("map not identified: no hypothesis passed the improved mode's match-count and "
-                   "residual tests")
-    else:
-        message = (f"map not identified: {n_labelled} star(s) matched, at least {MIN_ATTITUDE_MATCHES} are "
-                   "needed to fit and check an attitude")
-    if att is None:
-        labels = np.full(n, -1, np.int64)
-    elapsed = time.perf_counter() - t0
-
-    rms_px = None
-    plausible = None
-    if att is not None:
-        rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
-        fov_dev = float(att.fov_deg) / float(fov_deg) - 1.0
-        plausible = rms_px <= WARN_RMS_PX and abs(fov_dev) <= WARN_FOV_DEVIATION
-        if rms_px > WARN_RMS_PX:
-            notes.append(f"residual RMS {rms_px:.1f} px is large: some labels are probably wrong")
-        if abs(fov_dev) > WARN_FOV_DEVIATION:
-            notes.append(f"the fitted FOV {float(att.fov_deg):.3f} deg differs from --fov {fov_deg:g} by "
-                         f"{100 * fov_dev:+.1f} %: the labels are probably wrong (or --width-px is)")
-
-    summary = {
-        "file": str(file),
-        "catalog": catalog,
-        "fov_deg": float(fov_deg),
-        "width_px": width_px,
-        "y_down": y_down,
-        "mode": mode,
-        "lam": "N" if lam is None else lam,
-        "n_points": n,
-        "n_identified": int(np.sum(labels >= 0)),
-        "identified": att is not None,
-        "plausible": plausible,
-        "message": message,
-        "notes": notes,
-        "time_s": round(elapsed, 3),
-        "reference": None,
-        "attitude": None,
-    }
-    ref_index = int(np.asarray(res.ref_index))
-    if att is not None and 0 <= ref_index < n:
-        summary["reference"] = {"point_id": str(point_ids[ref_index]),
-                                "star_id": int(np.asarray(res.ref_star))}
-    if att is not None:
-        summary["attitude"] = {
-            "ra_deg": _finite_or_none(att.ra_deg, 6),
-            "dec_deg": _finite_or_none(att.dec_deg, 6),
-            "roll_deg": _finite_or_none(att.roll_deg, 4),
-            "quaternion_xyzw": [round(float(q), 8) for q in att.quaternion],
-            "fitted_fov_deg": _finite_or_none(att.fov_deg, 5),
-            "plate_scale_arcsec_per_px": _finite_or_none(att.plate_scale_arcsec, 4),
-            "focal_px": _finite_or_none(att.focal, 3),
-            "centre_px": [round(float(att.centre_xy[0]), 3),
-                          round(float(att.centre_xy[1]) * (-1.0 if y_down else 1.0), 3)],
-            "centre_fitted": bool(fit_centre),
-            "rms_arcsec": _finite_or_none(att.rms_arcsec, 3),
-            "rms_px": round(rms_px, 4),
-            "n_used": int(att.n_used),
-        }
-    return MapSolution(summary, labels, ra, dec, resid, att, cat, res)
+            out.append(p)
+    return out
 
 
-def _identify(args) -> int:
-    lam = _parse_lam(args.lam)
-    point_ids, xy_px = read_centroids(args.map)
-    sol = solve_centroids(point_ids, xy_px, fov_deg=args.fov, catalog=args.catalog, width_px=args.width_px,
-                          lam=lam, mode=args.mode, y_down=not args.y_up, seed=args.seed,
-                          fit_centre=args.fit_centre, file=str(args.map))
-    summary, labels, ra, dec, resid = sol.summary, sol.labels, sol.ra_deg, sol.dec_deg, sol.residual_arcsec
-    y_down, width_px = summary["y_down"], summary["width_px"]
+def is_image(path) -> bool:
+    name = str(path).lower()
+    return any(name.endswith(s) for s in IMAGE_SUFFIXES)
 
-    if args.out:
+
+def _frame_size_comment(path):
+    """``(W, H)`` from a saved centroid file's ``# frame_px: W H`` first line, else ``None``."""
+    try:
+        with open(path, encoding="utf-8-sig", errors="replace") as fh:
+            first = fh.readline()
+    except OSError:
+        return None
+    m = re.match(r"#\s*frame_px:\s*(\d+)\s+(\d+)", first)
+    return (int(m.group(1)), int(m.group(2))) if m else None
+
+
+class Loaded:
+    """One input made ready: its frame, the camera size and where it came from."""
+
+    def __init__(self, path, frame, width_px, height_px, size_source, image=None, centroids=None,
+                 extract_s=0.0, contest=None):
+        self.path, self.frame, self.width_px, self.height_px = path, frame, width_px, height_px
+        self.size_source, self.image, self.centroids = size_source, image, centroids
+        self.extract_s = extract_s
+        self.contest = contest
+
+
+def _load(path, args) -> Loaded:
+    """Read one input: an image (stars extracted) or a centroid list."""
+    from .contest import match_contest_map
+
+    if is_image(path):
+        from .image import extract_centroids, read_image
+
+        img = read_image(path)
+        t0 = time.perf_counter()
+        cen = extract_centroids(img, threshold_sigma=args.threshold_sigma, min_area_px=args.min_area_px,
+                                max_sources=args.max_sources)
+        dt = time.perf_counter() - t0
+        ids = np.array([str(i + 1) for i in range(len(cen.flux))])
+        frame = Frame(ids, cen.xy_px, cen.flux, str(path))
+        h, w = img.shape
+        return Loaded(path, frame, w, h, "image", img if args.plot else None, cen, dt)
+    table = read_centroid_table(path)
+    flux = table.flux
+    if flux is None and table.mag is not None:
+        flux = 10.0 ** (-0.4 * np.asarray(table.mag, np.float64))
+    frame = Frame(table.point_ids, table.xy_px, flux, str(path))
+    contest = match_contest_map(path)
+    size = _frame_size_comment(path)
+    if size is not None:
+        return Loaded(path, frame, size[0], size[1], "file", contest=contest)
+    if contest is not None:
+        return Loaded(path, frame, contest.width_px, contest.height_px, "contest2019", contest=contest)
+    return Loaded(path, frame, None, None, "guessed", contest=contest)
+
+
+def _camera_for(item: Loaded, args) -> tuple:
+    """``(Camera, notes)`` of one input from the options and what the input says about itself."""
+    notes = []
+    w = args.width_px or item.width_px
+    h = args.height_px or item.height_px
+    if w is None or h is None:
+        gw, gh = guess_frame_size(item.frame.xy_px)
+        w, h = w or gw, h or (w if w else gh)
+        notes.append(f"frame size not given: taken as {w} x {h} px from the points (pass --width-px and "
+                     "--height-px)")
+    parity = args.parity
+    centre = tuple(args.centre_px) if args.centre_px else None
+    if item.contest is not None:
+        if parity is None:
+            parity = item.contest.parity
+            notes.append(f"{item.contest.name} of the contest2019 data set: a mirrored data set, solved "
+                         "with --parity mirrored (SPEC 'Parity')")
+        if centre is None and (w, h) == (item.contest.width_px, item.contest.height_px):
+            centre = item.contest.centre_px
+    cam = Camera(fov_deg=float(args.fov), width_px=int(w), height_px=int(h), centre_px=centre,
+                 parity=parity or "physical", fit_centre=bool(args.fit_centre))
+    try:
+        cam.validate()
+    except SolveError as exc:
+        raise CliError(str(exc)) from None
+    return cam, notes
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def _target(option, path, many: bool, suffix: str) -> Path | None:
+    """Where an optional per-frame output goes: the given file for one frame, ``DIR/<stem><suffix>``
+    for several (the option is then a folder)."""
+    if not option:
+        return None
+    if not many:
+        return Path(option)
+    stem = Path(path).name
+    for s in IMAGE_SUFFIXES + (".csv", ".txt"):
+        if stem.lower().endswith(s):
+            stem = stem[:-len(s)]
+            break
+    return Path(option) / f"{stem}{suffix}"
+
+
+def _check_writable(option, many: bool, what: str) -> None:
+    """Fail before the work when an output cannot be written (its folder missing or not writable)."""
+    if not option:
+        return
+    p = Path(option)
+    if many:
         try:
-            write_identification_csv(args.out, point_ids, xy_px, labels, ra, dec, resid)
+            p.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise CliError(f"cannot write {args.out}: {exc.strerror or exc}") from None
-    if args.plot:
-        try:
-            plot_identification(args.plot, point_ids, xy_px, labels, sol.att, sol.cat, width_px, y_down,
-                                summary)
-        except OSError as exc:
-            raise CliError(f"cannot write {args.plot}: {exc.strerror or exc}") from None
-
-    if args.json:
-        rows = identification_rows(point_ids, xy_px, labels, ra, dec, resid)
-        stars = [dict(zip(rows[0], r, strict=True)) for r in rows[1:]]
-        for s in stars:
-            for k in ("x_px", "y_px", "ra_deg", "dec_deg", "residual_arcsec"):
-                s[k] = float(s[k]) if s[k] != "" else None
-            s["star_id"] = int(s["star_id"])
-        summary["stars"] = stars
-        json.dump(summary, sys.stdout, indent=2)
-        sys.stdout.write("\n")
+            raise CliError(f"cannot write {what} to {p}/: {exc.strerror or exc}") from None
+        folder = p
     else:
-        for line in _summary_lines(summary):
-            print(f"# {line}")
-        if not args.out:
-            write_identification_csv(sys.stdout, point_ids, xy_px, labels, ra, dec, resid)
-    return 0
+        folder = p.parent if str(p.parent) else Path(".")
+        if p.is_dir():
+            raise CliError(f"cannot write {what} to {p}: it is a directory")
+    if not folder.is_dir() or not os.access(folder, os.W_OK):
+        raise CliError(f"cannot write {what} to {p}: the folder {folder} does not exist or is not writable")
 
 
-def _summary_lines(s) -> list[str]:
-    lam = s["lam"]
-    mode = s["mode"]
-    lines = [f"{s['file']}: {s['n_points']} points, catalog {s['catalog']}, FOV {s['fov_deg']:g} deg, "
-             f"frame {s['width_px']} px, y {'down' if s['y_down'] else 'up'}, mode {mode}, lambda {lam}",
-             s["message"]]
+def _rows(sol, item, with_file: bool, with_flux: bool) -> list:
+    f = item.frame
+    rows = identification_rows(f.point_ids, f.xy_px, sol.labels, sol.ra_deg, sol.dec_deg, sol.residual_arcsec)
+    head, body = rows[0], rows[1:]
+    if with_flux:
+        head = head + ["flux"]
+        flux = f.flux if f.flux is not None else np.full(len(body), np.nan)
+        body = [r + ["" if not np.isfinite(x) else f"{x:.6g}"] for r, x in zip(body, flux, strict=True)]
+    if with_file:
+        head = ["file"] + head
+        body = [[str(item.path)] + r for r in body]
+    return [head] + body
+
+
+def _summary_lines(s, many: bool) -> list[str]:
+    depth = "" if s["mag_limit"] is None else f" V<={s['mag_limit']:g} ({s['mag_limit_rule']})"
+    lines = [f"{s['file']}: {s['n_points']} points, catalog {s['catalog']}{depth}, FOV {s['fov_deg']:g} deg, "
+             f"frame {s['width_px']} x {s['height_px']} px, parity {s['parity']}, mode {s['mode']}, "
+             f"lambda {s['lam']}", s["message"]]
     a = s["attitude"]
     if a is not None:
         if s["reference"]:
             lines[-1] += f" (reference {s['reference']['point_id']} = star {s['reference']['star_id']})"
         q = ", ".join(f"{x:.8f}" for x in a["quaternion_xyzw"])
         lines += [
-            f"boresight RA {a['ra_deg']:.6f} deg, Dec {a['dec_deg']:+.6f} deg, roll {a['roll_deg']:.4f} deg",
+            f"boresight RA {a['ra_deg']:.6f} deg, Dec {a['dec_deg']:+.6f} deg, roll {a['roll_deg']:.4f} deg"
+            + (" (of the MIRROR image)" if a["mirrored"] else ""),
             f"quaternion camera->J2000 (x, y, z, w): {q}",
             f"fitted FOV {a['fitted_fov_deg']:.4f} deg across {s['width_px']} px "
             f"(plate scale {a['plate_scale_arcsec_per_px']:.3f} arcsec/px, focal {a['focal_px']:.1f} px, "
@@ -362,71 +268,176 @@ def _summary_lines(s) -> list[str]:
             f"residual RMS {a['rms_arcsec']:.2f} arcsec = {a['rms_px']:.3f} px over {a['n_used']} stars",
         ]
     lines += [f"note: {x}" for x in s["notes"]]
+    if many:  # one line per frame
+        return [lines[0].split(":")[0] + ": " + lines[1] + ("" if a is None else
+                f"; RA {a['ra_deg']:.4f}, Dec {a['dec_deg']:+.4f}, roll {a['roll_deg']:.2f} deg, "
+                f"FOV {a['fitted_fov_deg']:.3f} deg, rms {a['rms_px']:.2f} px")
+                + "".join(f"; note: {x}" for x in s["notes"])]
     return lines
 
 
-def plot_identification(path, point_ids, xy_px, labels, att, cat, width_px, y_down, summary) -> None:
-    """PNG like the paper's Figs. 10-13: the observed map with its labels (left) beside the catalog
-    stars projected around the solved boresight (right)."""
-    import matplotlib
+def _json_frame(sol, item) -> dict:
+    summary = dict(sol.summary)
+    rows = identification_rows(item.frame.point_ids, item.frame.xy_px, sol.labels, sol.ra_deg, sol.dec_deg,
+                               sol.residual_arcsec)
+    stars = [dict(zip(rows[0], r, strict=True)) for r in rows[1:]]
+    flux = item.frame.flux
+    for i, s in enumerate(stars):
+        for k in ("x_px", "y_px", "ra_deg", "dec_deg", "residual_arcsec"):
+            s[k] = float(s[k]) if s[k] != "" else None
+        s["star_id"] = int(s["star_id"])
+        if flux is not None:
+            s["flux"] = float(flux[i])
+    summary["stars"] = stars
+    if item.centroids is not None:
+        c = item.centroids
+        summary["extraction"] = {"n_detected": int(c.n_detected), "n_kept": int(len(c.flux)),
+                                 "rejected": {k: int(v) for k, v in c.rejected.items()},
+                                 "background": float(c.background), "background_rms": float(c.background_rms),
+                                 "time_s": round(item.extract_s, 4)}
+    return summary
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    from .attitude import project_catalog
+# --------------------------------------------------------------------------- identify
 
-    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(12, 6.2))
-    for ax in (ax0, ax1):
-        ax.set_xlim(0, width_px)
-        ax.set_ylim(width_px, 0) if y_down else ax.set_ylim(0, width_px)
-        ax.set_aspect("equal")
-        ax.set_xlabel("x [px]")
-        ax.set_ylabel("y [px]" + (" (down)" if y_down else ""))
-    ok = labels >= 0
-    ax0.scatter(xy_px[~ok, 0], xy_px[~ok, 1], s=18, c="0.55", marker="o", label="not identified")
-    ax0.scatter(xy_px[ok, 0], xy_px[ok, 1], s=24, c="tab:blue", marker="o", label="identified")
-    for pid, (x, y), lab in zip(point_ids, xy_px, labels, strict=True):
-        ax0.annotate(f"{pid}" + (f" ({lab})" if lab >= 0 else ""), (x, y), xytext=(4, 3),
-                     textcoords="offset points", fontsize=7)
-    ax0.set_title(f"observed: {summary['file'].split('/')[-1]} ({int(ok.sum())}/{len(labels)} identified)",
-                  fontsize=10)
-    ax0.legend(loc="best", fontsize=7, framealpha=0.6)
-    if att is None:
-        ax1.text(0.5 * width_px, 0.5 * width_px, "not identified", ha="center", va="center", fontsize=14)
-        ax1.set_title("catalog", fontsize=10)
+
+def _progress(iterable, total, enabled, desc):
+    if not enabled:
+        return iterable
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - a dependency
+        return iterable
+    return tqdm(iterable, total=total, desc=desc, file=sys.stderr, leave=False)
+
+
+def _identify(args) -> int:
+    lam = _parse_lam(args.lam)
+    paths = _expand(args.inputs)
+    many = len(paths) > 1
+    for option, what in ((args.out, "the table"), (args.plot, "the figure"), (args.wcs, "the WCS"),
+                         (args.save_centroids, "the centroids")):
+        _check_writable(option, many and option is not args.out, what)
+    if args.save_centroids and not all(is_image(p) for p in paths):
+        raise CliError("--save-centroids needs image inputs (a centroid list is already one)")
+    failed = 0
+    items = []
+    show = many and sys.stderr.isatty()
+    for p in _progress(paths, len(paths), show, "reading"):
+        try:
+            items.append(_load(p, args))
+        except (CentroidFileError, ValueError) as exc:
+            if not many:
+                raise
+            print(f"error: {exc}", file=sys.stderr)
+            failed += 1
+    groups = {}
+    for it in items:
+        cam, notes = _camera_for(it, args)
+        catalog = args.catalog or ("contest2019" if it.contest is not None else "hipparcos")
+        groups.setdefault((cam, catalog), []).append((it, notes))
+    solved = []
+    t0 = time.perf_counter()
+    for (cam, catalog), members in _progress(groups.items(), len(groups), show and len(groups) > 1,
+                                             "solving"):
+        try:
+            sols = solve_frames([it.frame for it, _ in members], cam, catalog=catalog,
+                                mag_limit=args.mag_limit, mode=args.mode, lam=lam, seed=args.seed)
+        except SolveError as exc:
+            raise CliError(str(exc)) from None
+        for (it, notes), sol in zip(members, sols, strict=True):
+            sol.summary["notes"] = notes + sol.summary["notes"]
+            if it.centroids is not None:
+                sol.summary["extract_time_s"] = round(it.extract_s, 4)
+            solved.append((it, sol))
+    t_solve = time.perf_counter() - t0
+    order = {str(p): i for i, p in enumerate(paths)}
+    solved.sort(key=lambda t: order[str(t[0].path)])
+    _write_outputs(solved, args, many)
+    with_flux = any(it.frame.flux is not None for it, _ in solved)
+    if args.json:
+        docs = [_json_frame(sol, it) for it, sol in solved]
+        json.dump(docs if many else (docs[0] if docs else {}), sys.stdout, indent=2)
+        sys.stdout.write("\n")
     else:
-        pxy, front = (np.asarray(a) for a in project_catalog(att, np.asarray(cat.unit_vectors, np.float32)))
-        if y_down:
-            pxy = pxy * np.array([1.0, -1.0])
-        inside = front & np.all((pxy >= 0) & (pxy <= width_px), axis=1)
-        mags = cat.magnitudes[inside]
-        size = 6.0 + 60.0 * np.clip((6.5 - mags) / 6.5, 0.0, 1.0) ** 2
-        ax1.scatter(pxy[inside, 0], pxy[inside, 1], s=size, c="k", marker="*", label="catalog")
-        matched = set(int(x) for x in labels[ok])
-        for i in np.flatnonzero(inside):
-            sid = int(cat.ids[i])
-            ax1.annotate(str(sid), pxy[i], xytext=(4, 3), textcoords="offset points", fontsize=7,
-                         color="tab:blue" if sid in matched else "0.4")
-        ax1.scatter(xy_px[:, 0], xy_px[:, 1], s=40, facecolors="none", edgecolors="tab:red", linewidths=0.8,
-                    label="observed")
-        a = summary["attitude"]
-        ax1.set_title(f"catalog around RA {a['ra_deg']:.3f}, Dec {a['dec_deg']:+.3f}, "
-                      f"roll {a['roll_deg']:.2f} deg\nfitted FOV {a['fitted_fov_deg']:.3f} deg, "
-                      f"rms {a['rms_arcsec']:.1f}\"", fontsize=10)
-        ax1.legend(loc="best", fontsize=7, framealpha=0.6)
-    fig.suptitle(f"mvdt-jax identify -- mode {summary['mode']}, catalog {summary['catalog']}, "
-                 f"FOV {summary['fov_deg']:g} deg", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+        for _, sol in solved:
+            for line in _summary_lines(sol.summary, many):
+                print(f"# {line}")
+        if many and solved:
+            n_ok = sum(bool(s.summary["identified"]) for _, s in solved)
+            ext = [it.extract_s for it, _ in solved if it.centroids is not None]
+            per_frame_ms = 1e3 * t_solve / len(solved)
+            print(f"# {n_ok} of {len(solved)} frames identified; identification {per_frame_ms:.1f} ms per "
+                  "frame in batch" + (f", extraction {1e3 * np.mean(ext):.1f} ms per image" if ext else ""))
+        if not args.out and solved:
+            import csv
+
+            w = csv.writer(sys.stdout, lineterminator="\n")
+            for k, (it, sol) in enumerate(solved):
+                rows = _rows(sol, it, many, with_flux)
+                w.writerows(rows if k == 0 else rows[1:])
+    return 2 if failed else 0
+
+
+def _write_outputs(solved, args, many: bool) -> None:
+    import csv
+
+    from .plot import plot_identification
+    from .wcs import write_wcs
+
+    def written(p):
+        print(f"wrote {p}", file=sys.stderr)
+
+    if args.out:
+        try:
+            with open(args.out, "w", newline="", encoding="utf-8") as fh:
+                w = csv.writer(fh, lineterminator="\n")
+                with_flux = any(it.frame.flux is not None for it, _ in solved)
+                for k, (it, sol) in enumerate(solved):
+                    rows = _rows(sol, it, many, with_flux)
+                    w.writerows(rows if k == 0 else rows[1:])
+        except OSError as exc:
+            raise CliError(f"cannot write {args.out}: {exc.strerror or exc}") from None
+        written(args.out)
+    for it, sol in solved:
+        try:
+            t = _target(args.wcs, it.path, many, ".wcs")
+            if t is not None and sol.wcs is not None:
+                write_wcs(t, sol.wcs)
+                written(t)
+            t = _target(args.save_centroids, it.path, many, ".csv")
+            if t is not None and it.centroids is not None:
+                from .image import write_centroids_csv
+
+                with open(t, "w", newline="", encoding="utf-8") as fh:
+                    fh.write(f"{FRAME_COMMENT} {it.width_px} {it.height_px}\n")
+                    write_centroids_csv(fh, it.centroids, it.frame.point_ids)
+                written(t)
+            t = _target(args.plot, it.path, many, ".png")
+            if t is not None:
+                plot_identification(t, it.frame.point_ids, it.frame.xy_px, sol.labels, sol.summary, sol.att,
+                                    sol.cat, image=it.image)
+                written(t)
+        except OSError as exc:
+            raise CliError(f"cannot write an output of {it.path}: {exc.strerror or exc}") from None
 
 
 # --------------------------------------------------------------------------- entry point
 
 
+def _mag_limit(text):
+    if str(text).lower() == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a V magnitude or auto, got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m mvdt_jax", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m mvdt_jax", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"mvdt-jax {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="simulate maps and identify them")
     d.add_argument("--catalog", default="contest2019", choices=["contest2019", "hipparcos"])
@@ -438,26 +449,46 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--protocol", default="paper", choices=["paper", "sensor"])
     d.add_argument("--seed", type=int, default=0)
 
-    i = sub.add_parser("identify", help="identify one centroid list (point_id,x_px,y_px)",
-                       description="Identify the stars of one centroid list and fit the camera attitude.")
-    i.add_argument("map", help="centroid file: point_id,x_px,y_px (comma or whitespace separated, "
-                               "header optional)")
-    i.add_argument("--catalog", default="contest2019", choices=["contest2019", "hipparcos"])
-    i.add_argument("--fov", type=float, required=True, help="field of view (square side) in degrees")
-    i.add_argument("--width-px", type=int, default=None,
-                   help="frame width in pixels (square frame; default: the smallest power of two >= the "
-                        "largest coordinate)")
+    i = sub.add_parser("identify", help="identify camera frames: images or centroid lists",
+                       description="Identify the stars of camera frames (images or centroid lists) and fit "
+                                   "the camera attitude. Several files (or a quoted glob) run as one batch.")
+    i.add_argument("inputs", nargs="+", metavar="FILE",
+                   help="image (TIFF, PNG, JPEG, FITS) or centroid list point_id,x_px,y_px[,flux|mag] "
+                        "(x = column, y = row growing downwards, 0-based pixel centres)")
+    i.add_argument("--catalog", default=None, choices=["contest2019", "hipparcos"],
+                   help="guide catalog (default: hipparcos; contest2019 for the bundled contest maps)")
+    i.add_argument("--mag-limit", type=_mag_limit, default="auto",
+                   help="catalog depth, V (hipparcos only; default auto: the depth whose star density "
+                        "matches the frames' number of points)")
+    i.add_argument("--fov", type=float, required=True, help="horizontal field of view in degrees (across "
+                                                              "the frame width)")
+    i.add_argument("--width-px", type=int, default=None, help="frame width in pixels (default: the image's, "
+                   "a saved centroid file's, or guessed from the points)")
+    i.add_argument("--height-px", type=int, default=None, help="frame height in pixels (as --width-px; a "
+                   "guess is square)")
+    i.add_argument("--centre-px", type=float, nargs=2, default=None, metavar=("X", "Y"),
+                   help="optical centre in pixels (default: the frame centre)")
+    i.add_argument("--fit-centre", action="store_true",
+                   help="fit the optical centre instead of assuming it (needs many stars)")
+    i.add_argument("--parity", default=None, choices=["physical", "mirrored", "auto"],
+                   help="physical (default): a camera image; mirrored: its mirror image (the contest2019 "
+                        "maps, recognised by their content); auto: try both")
     i.add_argument("--lam", default=None, help="reference stars λ (integer, or N = all; default N)")
     i.add_argument("--mode", default="improved", choices=["improved", "faithful"],
                    help="identification mode (default improved)")
-    i.add_argument("--y-up", action="store_true",
-                   help="the y axis points up (default: y grows downwards, image rows)")
-    i.add_argument("--fit-centre", action="store_true",
-                   help="fit the optical centre instead of assuming the frame centre (needs many stars)")
     i.add_argument("--seed", type=int, default=0, help="seed of the random reference choice when N > λ")
+    i.add_argument("--threshold-sigma", type=float, default=5.0, help="images: detection threshold in "
+                   "background sigma (default 5)")
+    i.add_argument("--min-area-px", type=int, default=5, help="images: minimum source area (default 5 px)")
+    i.add_argument("--max-sources", type=int, default=60, help="images: keep the brightest K (default 60)")
     i.add_argument("--out", default=None, help="write the table to this CSV file (default: stdout)")
-    i.add_argument("--plot", default=None, help="write a PNG of the observed and the catalog map")
     i.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    i.add_argument("--wcs", default=None, help="write a FITS TAN WCS of the solved frame (several "
+                   "frames: a folder)")
+    i.add_argument("--plot", default=None, help="write a PNG of the frame with its labels (over the "
+                   "image for an image input; several frames: a folder)")
+    i.add_argument("--save-centroids", default=None, help="images: write the extracted centroids as "
+                   "point_id,x_px,y_px,flux (several frames: a folder)")
     for sp in (d, i):
         sp.add_argument("--no-cache", action="store_true",
                         help="do not keep compiled kernels between runs (default: kept in "

@@ -22,7 +22,7 @@ def _cut(maps, n_keep=N_KEEP):
     """Keep the ``n_keep`` valid points nearest the frame centre: a clean map of a smaller circle
     (no star missing inside it), so every kernel compiles for one bucket size."""
     xy = np.asarray(maps.xy, np.float64)
-    centre = 512.0 if maps.y_down else 0.0  # sensor frames: 1024 px, centre at (512, 512)
+    centre = 512.0 if maps.info.get("f_px") is not None else 0.0  # sensor frames: 1024 px, centre (512, 512)
     r = np.where(np.asarray(maps.valid), np.hypot(xy[..., 0] - centre, xy[..., 1] - centre), np.inf)
     rank = np.argsort(np.argsort(r, axis=1, kind="stable"), axis=1)
     valid = np.asarray(maps.valid) & (rank < n_keep)
@@ -118,7 +118,7 @@ def test_observed_geometry_paper_and_sensor(db12, contest):
     maps = mj.simulate(db12, 5, n_maps=2, protocol="sensor", sigma=0, phi=0)
     f = np.asarray(maps.info["f_px"])
     g = common.observed_geometry(
-        np.asarray(maps.xy), np.asarray(maps.valid), f_px=f, width_px=1024, y_down=True
+        np.asarray(maps.xy), np.asarray(maps.valid), f_px=f, width_px=1024
     )
     # angles between observed vectors equal the catalog angles of the true stars (0.5 px noise)
     v, ok, truth = g.vectors[0], g.valid[0], np.asarray(maps.truth)[0]
@@ -167,13 +167,13 @@ def test_false_stars_are_rejected(name, dbs, paper_noisy):
 @pytest.mark.parametrize("name", ["gmv", "pyramid", "siss", "stod"])
 def test_sensor_frames_with_true_focal_length(name, dbs, sensor_clean):
     xy, valid, truth, f = sensor_clean
-    res = MODULES[name].identify(dbs[name], xy, valid, f_px=f, width_px=1024, y_down=True)
+    res = MODULES[name].identify(dbs[name], xy, valid, f_px=f, width_px=1024)
     e = _eval(res, truth, valid)
     assert e["n_wrong"] == 0
     if name == "pyramid":
         assert e["star_accuracy"] == 1.0
-    # the mirror image (wrong image convention) cannot give the true identities
-    res2 = MODULES[name].identify(dbs[name], xy, valid, f_px=f, width_px=1024, y_down=False)
+    # the mirror image (wrong parity) cannot give the true identities
+    res2 = MODULES[name].identify(dbs[name], xy, valid, f_px=f, width_px=1024, parity="mirrored")
     assert _eval(res2, truth, valid)["n_correct"] <= int((valid & (truth < 0)).sum()) + int(
         (res2.labels < 0).sum()
     )
@@ -336,7 +336,6 @@ def test_tetra3rs_adapter(contest, db12, order, tmp_path, monkeypatch):
         np.asarray(maps.xy),
         np.asarray(maps.valid),
         width_px=1024,
-        y_down=True,
         order=order,
         truth=np.asarray(maps.truth),
     )
@@ -361,7 +360,6 @@ def test_cedar_adapter(contest, db12):
         np.asarray(maps.xy),
         np.asarray(maps.valid),
         width_px=1024,
-        y_down=True,
         order="brightest",
         truth=np.asarray(maps.truth),
     )

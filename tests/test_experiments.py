@@ -199,7 +199,7 @@ def _fake_simulate(db, key, n_maps, protocol="paper", sigma=0, phi=0, n_max=None
     valid = np.arange(n)[None, :].repeat(n_maps, 0) < 30
     truth = np.where(valid, np.arange(n)[None, :] + 1, -1).astype(np.int32)
     return mj.StarMaps(xy=rng.uniform(-1, 1, (n_maps, n, 2)).astype(np.float32), valid=valid, truth=truth,
-                       y_down=False, info={})
+                       parity="physical", info={})
 
 
 @pytest.fixture

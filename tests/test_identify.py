@@ -71,13 +71,36 @@ def test_invariance_rotation_scale_order(db12, maps12):
     assert np.mean(np.all(res.labels == base.labels[:, perm], axis=1)) >= 0.95
 
 
-def test_mirrored_input_with_y_down(db12, maps12):
+def test_mirrored_input_with_parity(db12, maps12):
     base = _np(mj.identify(db12, maps12.xy, maps12.valid))
+    assert not base.mirrored.any()
     mirrored = np.asarray(maps12.xy) * np.array([1, -1], np.float32)
-    res = _np(mj.identify(db12, mirrored, maps12.valid, y_down=True))
+    res = _np(mj.identify(db12, mirrored, maps12.valid, parity="mirrored"))
     np.testing.assert_array_equal(res.labels, base.labels)
+    assert res.mirrored.all()
     bad = mj.evaluate(mj.identify(db12, mirrored, maps12.valid).labels, maps12.truth, maps12.valid)
     assert bad["star_accuracy"] < 0.5  # the parity trap: a mirror image labels almost nothing
+    with pytest.warns(FutureWarning, match="y_down"):
+        old = _np(mj.identify(db12, mirrored, maps12.valid, y_down=True))
+    np.testing.assert_array_equal(old.labels, base.labels)
+    with pytest.raises(ValueError, match="parity"):
+        mj.identify(db12, mirrored, maps12.valid, parity="flipped")
+
+
+def test_auto_parity_keeps_the_verified_one(db12):
+    maps = mj.simulate(db12, 8, n_maps=8, protocol="sensor", noise_px=0.2)
+    xy = np.asarray(maps.xy)
+    mirrored = xy * np.array([1, -1], np.float32) + np.array([0, 1024], np.float32)
+    both = np.concatenate([xy, mirrored])
+    valid = np.concatenate([np.asarray(maps.valid)] * 2)
+    truth = np.concatenate([np.asarray(maps.truth)] * 2)
+    res = _np(mj.identify(db12, both, valid, mode="improved", parity="auto", optical_centre=(512, 512)))
+    ok = res.identified
+    assert ok.mean() >= 0.9
+    np.testing.assert_array_equal(res.mirrored[ok], np.repeat([False, True], 8)[ok])
+    assert mj.evaluate(res.labels, truth, valid)["n_wrong"] == 0
+    # the boresight of the mirrored copy is given in its own pixel frame: the centre maps back
+    np.testing.assert_allclose(res.centre_xy[ok], 512.0, atol=1e-3)
 
 
 def test_padding_never_changes_a_result(db12, maps12):

@@ -40,7 +40,7 @@ def test_each_switch_can_be_turned_off(db12, noisy, switch):
 
 def test_sensor_attitude_and_scale_are_recovered(db12):
     maps = mj.simulate(db12, 4, n_maps=24, protocol="sensor", noise_px=0.3, width_px=1024)
-    res = _np(mj.identify(db12, maps.xy, maps.valid, mode="improved", y_down=True, optical_centre=(512, 512)))
+    res = _np(mj.identify(db12, maps.xy, maps.valid, mode="improved", optical_centre=(512, 512)))
     ok = res.identified
     assert ok.mean() >= 0.9
     bore = np.asarray(maps.info["boresight"], dtype=np.float64)
@@ -74,7 +74,7 @@ def test_improved_is_rotation_invariant(db12, noisy):
 
 def test_faithful_also_reports_an_attitude(db12):
     maps = mj.simulate(db12, 6, n_maps=8, protocol="sensor", noise_px=0.0)
-    res = _np(mj.identify(db12, maps.xy, maps.valid, y_down=True))
+    res = _np(mj.identify(db12, maps.xy, maps.valid))
     assert res.attitude_ok.mean() >= 0.75
     assert np.all(np.isnan(res.ra_deg[~res.attitude_ok]))
     assert np.all(np.isfinite(res.quaternion[res.attitude_ok]))

@@ -17,7 +17,7 @@ def test_same_key_same_maps(db12):
 def test_paper_maps_are_guide_neighbourhoods(db12):
     maps = mj.simulate(db12, 0, n_maps=16, sigma=3, phi=2)
     xy, valid, truth = (np.asarray(a) for a in (maps.xy, maps.valid, maps.truth))
-    assert xy.shape == (16, db12.capacity + 3, 2) and not maps.y_down
+    assert xy.shape == (16, db12.capacity + 3, 2) and maps.parity == "physical"
     idx = np.asarray(db12.nbr_index)
     ids = np.asarray(db12.ids)
     for b in range(16):
@@ -50,7 +50,7 @@ def test_phi_larger_than_map_drops_all(small_db):
 def test_sensor_protocol(db12):
     maps = mj.simulate(db12, 2, n_maps=32, protocol="sensor", sigma=1, phi=0, width_px=512, noise_px=0.0)
     xy, valid, truth = (np.asarray(a) for a in (maps.xy, maps.valid, maps.truth))
-    assert maps.y_down
+    assert maps.parity == "physical"
     assert np.all((xy[valid] >= 0) & (xy[valid] < 512))
     assert np.all((valid & (truth == -1)).sum(1) == 1)
     # no two stars closer than the merge distance (before noise)
