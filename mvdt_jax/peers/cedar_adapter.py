@@ -70,6 +70,7 @@ def solve(
     valid,
     *,
     width_px: int,
+    height_px: int | None = None,
     parity: str = "physical",
     order: str = "random",
     truth=None,
@@ -81,16 +82,18 @@ def solve(
     :func:`mvdt_jax.peers.tetra3rs_adapter.solve` for ``order``. cedar-solve reads centroids brightest
     first and takes no brightness values, so ``"brightest"`` is the order alone. ``wall_s`` is the
     batch's wall time (interpreter start and database load included) divided by the maps.
-    ``parity`` as there: a mirrored frame is flipped into a camera image before cedar-solve sees it."""
+    ``parity`` as there: a mirrored frame is flipped into a camera image before cedar-solve sees it.
+    ``height_px`` defaults to ``width_px`` (a square frame)."""
     xy = np.asarray(xy, np.float64)
     valid = np.asarray(valid, bool)
     b, n = valid.shape
     orders, _ = frame_orders(valid, order, truth, db.mag_of, seed)
     check_parity(parity)
+    height_px = width_px if height_px is None else int(height_px)
     pts = []
     for i in range(b):
         p = xy[i, orders[i]]
-        row = (width_px - p[:, 1]) if parity == "mirrored" else p[:, 1]
+        row = (height_px - p[:, 1]) if parity == "mirrored" else p[:, 1]
         pts.append(np.stack([row, p[:, 0]], axis=1))
     offs = np.concatenate([[0], np.cumsum([len(p) for p in pts])]).astype(np.int64)
     with tempfile.TemporaryDirectory() as tmp:
@@ -99,7 +102,7 @@ def solve(
             fin,
             offsets=offs,
             yx=np.concatenate(pts) if pts else np.zeros((0, 2)),
-            size=np.array([width_px, width_px]),
+            size=np.array([height_px, width_px]),
             fov=np.float64(db.fov_deg),
             timeout_ms=np.int64(solve_timeout_ms),
         )
@@ -114,6 +117,7 @@ def solve(
         total = time.perf_counter() - t0
         r = np.load(fout, allow_pickle=False)
         status, tsolve = r["status"], r["t_solve"]
+        attitude = np.asarray(r["attitude"], np.float64) if "attitude" in r else None
         mo, mi, mid = r["match_offsets"], r["match_index"], r["match_id"]
     labels = np.full((b, n), -1, np.int32)
     for i in range(b):
@@ -127,4 +131,5 @@ def solve(
         np.asarray(tsolve, np.float64),
         np.full(b, total / max(b, 1)),
         np.asarray(status).astype(object),
+        attitude,
     )

@@ -11,7 +11,8 @@ JAX needs numpy 2). Usage::
 and turned into a database with ``generate_database(max_fov=FOV)``.
 ``FRAMES.npz``: ``offsets [B+1]`` into ``yx [M, 2]`` (pixels from the top-left corner, (row, col), in
 the order to pass), ``size`` (height, width), ``fov``. ``RESULTS.npz``: per frame ``status``, ``t_solve``
-(ms), and ``match_offsets [B+1]`` into ``match_index`` (row in the frame) / ``match_id``.
+(ms), ``attitude [B, 4]`` (RA, Dec, roll, FOV in degrees as cedar-solve reports them; NaN when not
+solved) and ``match_offsets [B+1]`` into ``match_index`` (row in the frame) / ``match_id``.
 """
 
 import sys
@@ -54,18 +55,21 @@ def solve(db_npz, frames_npz, out):
     fr = np.load(frames_npz)
     offs, yx, size, fov = fr["offsets"], fr["yx"], tuple(int(s) for s in fr["size"]), float(fr["fov"])
     timeout = int(fr["timeout_ms"]) if "timeout_ms" in fr else 5000
-    status, tsolve, m_off, m_idx, m_id = [], [], [0], [], []
+    status, tsolve, m_off, m_idx, m_id, att = [], [], [0], [], [], []
     for b in range(len(offs) - 1):
         p = yx[offs[b] : offs[b + 1]]
         if len(p) < 4:
             status.append("too_few")
             tsolve.append(0.0)
+            att.append([np.nan] * 4)
             m_off.append(m_off[-1])
             continue
         r = t3.solve_from_centroids(p, size, fov_estimate=fov, solve_timeout=timeout, return_matches=True)
         ok = r.get("RA") is not None
         status.append(str(r.get("status", "MATCH_FOUND" if ok else "NO_MATCH")))
         tsolve.append(float(r.get("T_solve", 0.0)))
+        keys = ("RA", "Dec", "Roll", "FOV")
+        att.append([float(r[k]) if ok and r.get(k) is not None else np.nan for k in keys])
         if ok:
             mc = np.asarray(r["matched_centroids"], np.float64).reshape(-1, 2)
             ids = np.asarray(r["matched_catID"]).reshape(-1)
@@ -79,6 +83,7 @@ def solve(db_npz, frames_npz, out):
         out,
         status=np.array(status),
         t_solve=np.array(tsolve),
+        attitude=np.array(att, np.float64).reshape(-1, 4),
         match_offsets=np.array(m_off, np.int64),
         match_index=np.array(m_idx, np.int64),
         match_id=np.array(m_id, np.int64),

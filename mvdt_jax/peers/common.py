@@ -17,7 +17,8 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 class PeerResult(NamedTuple):
     """labels ``[B, N] int32`` (catalog ids, -1 none), n_matched ``[B]``, identified ``[B] bool``,
     solve_ms ``[B] float64`` (the solver's own solve time), wall_s ``[B]`` (our wall clock per map,
-    conversion included), status ``[B]`` strings."""
+    conversion included), status ``[B]`` strings; attitude ``[B, 4]`` (RA, Dec, roll, FOV in degrees in
+    the solver's own conventions, NaN when not solved) where the adapter reports it, else ``None``."""
 
     labels: np.ndarray
     n_matched: np.ndarray
@@ -25,6 +26,7 @@ class PeerResult(NamedTuple):
     solve_ms: np.ndarray
     wall_s: np.ndarray
     status: np.ndarray
+    attitude: np.ndarray | None = None
 
 
 def check_parity(parity: str) -> None:
