@@ -1,20 +1,25 @@
 """Centroid lists in, identification tables out.
 
-Input (:func:`read_centroids`): one star per line, ``point_id, x_px, y_px``, separated by commas or by
-whitespace (spaces / tabs), with or without a header line. Blank lines and lines starting with ``#``
-are skipped. A header is a first line none of whose fields is a number; its column names may be
-``point_id``/``id``/``name``/``point``/``label``, ``x_px``/``x``/``col``, ``y_px``/``y``/``row`` (any
-case; extra columns are ignored), or three unknown names read as (id, x, y). Without a header every
-line has exactly three fields. Pixel coordinates are read as written (y growing downwards in the
-image convention is the caller's business).
+Input (:func:`read_centroid_table`, and :func:`read_centroids` for ids and positions only): one star per
+line, ``point_id, x_px, y_px``, separated by commas or by whitespace (spaces / tabs), with or without a
+header line. Blank lines and lines starting with ``#`` are skipped. A header is a first line none of
+whose fields is a number; its column names may be ``point_id``/``id``/``name``/``point``/``label``,
+``x_px``/``x``/``col``, ``y_px``/``y``/``row`` (any case; extra columns are ignored), or three unknown
+names read as (id, x, y). Without a header every line has exactly three fields. Pixel coordinates are
+read as written (y growing downwards in the image convention is the caller's business).
+:func:`read_centroid_table` also reads an optional brightness column, which needs the header: ``flux``
+(positive, any linear unit) and/or ``mag``/``magnitude`` (a magnitude; smaller is brighter); a header
+of three unknown names plus such columns is read as (id, x, y) too. :func:`read_centroids` ignores
+them, as any extra column.
 
 Any problem raises :class:`CentroidFileError` (a ``ValueError``) with one message naming the file,
 the line and the problem: unreadable path, empty file, missing column, a non-number or a non-finite
-coordinate, an empty or duplicate point id, fewer than :data:`MIN_POINTS` points.
+coordinate, a non-finite or non-positive flux, a non-finite magnitude, an empty or duplicate point id,
+fewer than :data:`MIN_POINTS` points.
 
 Output (:func:`write_identification_csv`): ``point_id,x_px,y_px,star_id,ra_deg,dec_deg,residual_arcsec``;
 ``star_id`` is -1 for an unidentified point; a NaN ``ra_deg``/``dec_deg``/``residual_arcsec`` is written
-as an empty field.
+as an empty field. (:func:`mvdt_jax.image.write_centroids_csv` writes centroid lists with flux.)
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import math
 import os
 import re
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -32,11 +38,22 @@ MIN_POINTS = 4  # MVDT-SI needs a reference and three neighbours
 ID_NAMES = ("point_id", "id", "name", "point", "label", "star", "pointid")
 X_NAMES = ("x_px", "x", "col", "column", "x_pixel", "xpx", "px_x")
 Y_NAMES = ("y_px", "y", "row", "y_pixel", "ypx", "px_y")
+FLUX_NAMES = ("flux",)
+MAG_NAMES = ("mag", "magnitude")
 OUTPUT_COLUMNS = ("point_id", "x_px", "y_px", "star_id", "ra_deg", "dec_deg", "residual_arcsec")
 
 
 class CentroidFileError(ValueError):
     """A centroid file that cannot be read; the message names the file, the line and the problem."""
+
+
+class CentroidTable(NamedTuple):
+    """A centroid list as read by :func:`read_centroid_table` (N points, in file order)."""
+
+    point_ids: np.ndarray  # [N] str
+    xy_px: np.ndarray  # [N, 2] float64: (x, y) pixel coordinates as written
+    flux: np.ndarray | None  # [N] float64 > 0, or None without a flux column
+    mag: np.ndarray | None  # [N] float64, or None without a mag/magnitude column
 
 
 def _is_number(text: str) -> bool:
@@ -53,21 +70,26 @@ def _split(line: str, comma: bool) -> list[str]:
     return line.split()
 
 
-def _header_columns(fields, where):
+def _find(names, aliases):
+    for i, n in enumerate(names):
+        if n in aliases:
+            return i
+    return None
+
+
+def _header_columns(fields, where, brightness: bool):
+    """Header fields -> ``([id, x, y], flux, mag)`` column indices (``flux``/``mag`` None if absent or
+    not asked for with ``brightness``)."""
     names = [re.sub(r"\s+", "_", f.strip().lower()) for f in fields]
-
-    def find(aliases):
-        for i, n in enumerate(names):
-            if n in aliases:
-                return i
-        return None
-
-    cols = [find(ID_NAMES), find(X_NAMES), find(Y_NAMES)]
+    extra = {"flux": _find(names, FLUX_NAMES), "mag": _find(names, MAG_NAMES)} if brightness else {}
+    extra = {k: c for k, c in extra.items() if c is not None}
+    cols = [_find(names, ID_NAMES), _find(names, X_NAMES), _find(names, Y_NAMES)]
     if all(c is not None for c in cols) and len(set(cols)) == 3:
-        return cols
+        return cols, extra.get("flux"), extra.get("mag")
     known = [c for c in cols if c is not None]
-    if len(fields) == 3 and not known:
-        return [0, 1, 2]  # three unknown names: positional (id, x, y)
+    rest = [i for i in range(len(fields)) if i not in extra.values()]
+    if len(rest) == 3 and not known:
+        return rest, extra.get("flux"), extra.get("mag")  # three unknown names: positional (id, x, y)
     missing = [label for label, c in zip(("point_id", "x_px", "y_px"), cols, strict=True) if c is None]
     raise CentroidFileError(
         f"{where}: header {','.join(fields)!r} lacks column(s) {', '.join(missing)} "
@@ -75,7 +97,7 @@ def _header_columns(fields, where):
 
 
 def read_centroids(path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a centroid list.
+    """Read a centroid list (ids and positions; any brightness column is ignored).
 
     Args:
         path: a file path (str or ``os.PathLike``).
@@ -85,6 +107,35 @@ def read_centroids(path) -> tuple[np.ndarray, np.ndarray]:
         CentroidFileError: with one message ``"<file>: line <n>: <problem>"`` (or ``"<file>: <problem>"``
         for whole-file problems).
     """
+    table = _read_table(path, brightness=False)
+    return table.point_ids, table.xy_px
+
+
+def read_centroid_table(path) -> CentroidTable:
+    """Read a centroid list with its optional ``flux`` and ``mag``/``magnitude`` columns (header needed).
+
+    Args:
+        path: a file path (str or ``os.PathLike``).
+    Returns:
+        :class:`CentroidTable` in file order; ``flux`` / ``mag`` are None where the file has no such column.
+    Raises:
+        CentroidFileError: as :func:`read_centroids`, and for a flux that is not a finite positive number
+        or a magnitude that is not a finite number.
+    """
+    return _read_table(path, brightness=True)
+
+
+def _number(text, label, where) -> float:
+    try:
+        val = float(text)
+    except ValueError:
+        raise CentroidFileError(f"{where}: {label} {text!r} is not a number") from None
+    if not math.isfinite(val):
+        raise CentroidFileError(f"{where}: {label} {text!r} is not finite")
+    return val
+
+
+def _read_table(path, brightness: bool) -> CentroidTable:
     name = os.fspath(path)
     try:
         raw = Path(name).read_bytes()
@@ -111,14 +162,15 @@ def read_centroids(path) -> tuple[np.ndarray, np.ndarray]:
     comma = "," in lines[0][1]
     first_no, first = lines[0]
     fields = _split(first, comma)
+    flux_col = mag_col = None
     if not any(_is_number(f) for f in fields):
-        cols = _header_columns(fields, f"{name}: line {first_no}")
+        cols, flux_col, mag_col = _header_columns(fields, f"{name}: line {first_no}", brightness)
         n_fields = len(fields)
         rows = lines[1:]
     else:
         cols, n_fields, rows = [0, 1, 2], 3, lines
 
-    ids, xy, seen = [], [], {}
+    ids, xy, flux, mag, seen = [], [], [], [], {}
     for no, line in rows:
         where = f"{name}: line {no}"
         if (comma and "," not in line and len(line.split()) > 1) or (not comma and "," in line):
@@ -132,16 +184,14 @@ def read_centroids(path) -> tuple[np.ndarray, np.ndarray]:
         pid = f[cols[0]]
         if not pid:
             raise CentroidFileError(f"{where}: empty point_id")
-        vals = []
-        for label, c in (("x_px", cols[1]), ("y_px", cols[2])):
-            s = f[c]
-            try:
-                val = float(s)
-            except ValueError:
-                raise CentroidFileError(f"{where}: {label} {s!r} is not a number") from None
-            if not math.isfinite(val):
-                raise CentroidFileError(f"{where}: {label} {s!r} is not finite")
-            vals.append(val)
+        vals = [_number(f[c], label, where) for label, c in (("x_px", cols[1]), ("y_px", cols[2]))]
+        if flux_col is not None:
+            val = _number(f[flux_col], "flux", where)
+            if val <= 0.0:
+                raise CentroidFileError(f"{where}: flux {f[flux_col]!r} is not positive")
+            flux.append(val)
+        if mag_col is not None:
+            mag.append(_number(f[mag_col], "mag", where))
         if pid in seen:
             raise CentroidFileError(f"{where}: duplicate point_id {pid!r} (first on line {seen[pid]})")
         seen[pid] = no
@@ -150,7 +200,9 @@ def read_centroids(path) -> tuple[np.ndarray, np.ndarray]:
     if len(ids) < MIN_POINTS:
         raise CentroidFileError(
             f"{name}: only {len(ids)} point(s); star identification needs at least {MIN_POINTS}")
-    return np.array(ids, dtype=str), np.array(xy, dtype=np.float64).reshape(-1, 2)
+    return CentroidTable(np.array(ids, dtype=str), np.array(xy, dtype=np.float64).reshape(-1, 2),
+                         None if flux_col is None else np.array(flux, dtype=np.float64),
+                         None if mag_col is None else np.array(mag, dtype=np.float64))
 
 
 def _fmt(x, digits):
