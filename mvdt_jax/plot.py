@@ -64,16 +64,11 @@ def plot_identification(path, point_ids, xy_px, labels, solution_summary, att, c
         ax.set_xlabel("x [px]")
         ax.set_ylabel("y [px] (rows, down)")
 
-    def draw_catalog(ax, color_matched="tab:green", color_other="0.6"):
+    def draw_catalog(ax, color_other="0.6"):
         if catalog_xy is None:
             return
         ax.scatter(catalog_xy[:, 0], catalog_xy[:, 1], s=_star_sizes(cat.magnitudes[catalog_idx]) * 2.5,
                    facecolors="none", edgecolors=color_other, linewidths=0.7, label="catalog star")
-        for (x, y), i in zip(catalog_xy, catalog_idx, strict=True):
-            sid = int(cat.ids[i])
-            if sid in matched:
-                ax.annotate(str(sid), (x, y), xytext=(5, -9), textcoords="offset points", fontsize=6,
-                            color=color_matched)
 
     if image is not None:
         img = np.asarray(image, np.float64)

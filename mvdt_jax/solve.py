@@ -41,6 +41,11 @@ DEPTH_STEP_MAG = 0.25
 DEPTH_MIN_MAG = 6.0
 DEPTH_MAX_MAG = 8.0
 MAG_LIMIT_RANGE = (2.0, 12.0)  # what --mag-limit accepts
+# the chance test (coincidence_probability): a solution is kept only when random points would match
+# as many catalog stars as closely with at most this probability, over all the hypotheses tried
+MAX_FALSE_ALARM = 1e-4
+CHANCE_RADIUS_RMS = 3.0  # a chance coincidence: a point within this many residual RMS of a star ...
+CHANCE_RADIUS_MIN_PX = 1.0  # ... and at least this many pixels
 
 
 class SolveError(ValueError):
@@ -316,6 +321,34 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
     return out
 
 
+def catalog_stars_in_frame(att, cat, camera: Camera, mirrored: bool) -> int:
+    """How many catalog stars the fitted camera ``att`` puts inside the frame."""
+    u = np.asarray(cat.unit_vectors, np.float64) @ np.asarray(att.rotation, np.float64)  # camera frame
+    front = u[:, 2] > 1e-6
+    z = np.where(front, u[:, 2], 1.0)[:, None]
+    xy = np.asarray(att.centre_xy, np.float64) + float(att.focal) * u[:, :2] / z
+    if mirrored:  # the fit's frame is (x, -y)
+        xy[:, 1] = -xy[:, 1]
+    inside = (front & (xy[:, 0] >= -0.5) & (xy[:, 0] <= camera.width_px - 0.5) & (xy[:, 1] >= -0.5)
+              & (xy[:, 1] <= camera.height_px - 0.5))
+    return int(inside.sum())
+
+
+def coincidence_probability(n_points: int, n_matched: int, n_catalog: int, radius_px: float,
+                            area_px2: float) -> float:
+    """An upper bound on the chance that ``n_points`` random points in a frame of ``area_px2`` pixels
+    match ``n_matched`` or more of the ``n_catalog`` catalog stars in it within ``radius_px``, over the
+    ``n_points**2`` hypotheses (references x candidates) a search may try: ``min(1, n_points**2 *
+    P(X >= n_matched))`` with ``X ~ Binomial(n_catalog, 1 - exp(-n_points pi r^2 / area))``. A true
+    solution has many stars matched to a fraction of a pixel (vanishing chance); a wrong one found
+    among dense catalog stars and many points has a few matches at a few pixels."""
+    from scipy.stats import binom
+
+    p = -math.expm1(-n_points * math.pi * radius_px**2 / area_px2)
+    tail = float(binom.sf(n_matched - 1, max(n_catalog, n_matched), p))
+    return min(1.0, float(n_points) ** 2 * tail)
+
+
 def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, n_labelled: int, camera: Camera, cat,
                     catalog, depth, depth_rule, mode, lam, time_s, unit_to_radec) -> FrameSolution:
     """Summary and outputs of one frame after the batched identification and fit."""
@@ -329,7 +362,18 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, n_labelled
     dec = np.full(n, np.nan)
     resid = np.full(n, np.nan)
     ok = False
+    chance = None
     if n_labelled >= MIN_ATTITUDE_MATCHES and bool(att.ok):
+        rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
+        n_cat = catalog_stars_in_frame(att, cat, camera, mirrored)
+        radius_px = max(CHANCE_RADIUS_MIN_PX, CHANCE_RADIUS_RMS * rms_px)
+        chance = coincidence_probability(n, n_labelled, n_cat, radius_px,
+                                         float(camera.width_px) * float(camera.height_px))
+    if chance is not None and chance > MAX_FALSE_ALARM:
+        message = (f"not identified: {n_labelled} matches at {rms_px:.2f} px RMS among {n_cat} catalog stars "
+                   f"in the frame could be chance (false-alarm probability {chance:.1e} > "
+                   f"{MAX_FALSE_ALARM:g})")
+    elif chance is not None:
         ok = True
         ra, dec = unit_to_radec(rays)
         resid = np.where(labels >= 0, att.residual_arcsec.astype(np.float64), np.nan)
@@ -396,6 +440,7 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, n_labelled
         "identified": ok,
         "mirrored": mirrored if ok else None,
         "plausible": plausible,
+        "false_alarm_probability": chance,
         "message": message,
         "notes": notes,
         "time_s": round(time_s, 4),
