@@ -171,11 +171,15 @@ def _load(path, args) -> Loaded:
 def _camera_for(item: Loaded, args) -> tuple:
     """``(Camera, notes)`` of one input from the options and what the input says about itself."""
     notes = []
-    w = args.width_px or item.width_px
-    h = args.height_px or item.height_px
+    w = args.width_px if args.width_px is not None else item.width_px
+    h = args.height_px if args.height_px is not None else item.height_px
     if w is None or h is None:
-        gw, gh = guess_frame_size(item.frame.xy_px)
-        w, h = w or gw, h or (w if w else gh)
+        try:
+            gw, _ = guess_frame_size(item.frame.xy_px)
+        except SolveError as exc:
+            raise CliError(str(exc)) from None
+        w = gw if w is None else w
+        h = w if h is None else h
         notes.append(f"frame size not given: taken as {w} x {h} px from the points (pass --width-px and "
                      "--height-px)")
     parity = args.parity

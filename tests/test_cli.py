@@ -134,7 +134,12 @@ def test_bad_path_and_options_cli(tmp_path, capsys):
                  ["identify", good, "--fov", -3],
                  ["identify", good, "--fov", 12, "--lam", 0],
                  ["identify", good, "--fov", 12, "--lam", "ten"],
-                 ["identify", good, "--fov", 12, "--width-px", 0]):
+                 ["identify", good, "--fov", 12, "--width-px", 0],
+                 ["identify", good, "--fov", 12, "--height-px", -5],
+                 ["identify", good, "--fov", 12, "--mag-limit", 40],
+                 ["identify", good, "--fov", 12, "--catalog", "contest2019", "--mag-limit", 7],
+                 ["identify", good, "--fov", 12, "--centre-px", "nan", 3],
+                 ["identify", tmp_path / "*.nothing", "--fov", 12]):
         rc, out, err = run_cli(capsys, *args)
         assert rc == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error: "), (args, err)
 
@@ -199,24 +204,41 @@ def test_cli_plain_output_table_on_stdout(capsys):
     assert rc == 0, err
     summary = [ln for ln in out.splitlines() if ln.startswith("# ")]
     assert any("boresight RA" in ln for ln in summary) and any("fitted FOV" in ln for ln in summary)
-    assert any("frame 512 px" in ln for ln in summary)  # guessed from the coordinates (max 489)
+    assert any("frame 512 x 512 px" in ln for ln in summary)  # the contest data set's frame
+    assert any("mirrored data set" in ln for ln in summary)  # recognised by its content
     rows = parse_table(out)
     assert len(rows) == 15 and list(rows[0]) == ["point_id", "x_px", "y_px", "star_id", "ra_deg", "dec_deg",
                                                  "residual_arcsec"]
 
 
-def test_cli_y_up_equals_flipped_y_down(tmp_path, capsys):
+def test_cli_parity_of_the_contest_map_and_its_mirror(tmp_path, capsys):
+    """xingtu01 is a mirrored data set: its rows flipped (y -> 512 - y) make a physical frame, which the
+    defaults identify with the same stars; the map itself, once it is not recognised as the contest
+    file, is not identified as physical, and is with --parity mirrored or auto."""
     ids, xy = read_centroids(XINGTU01)
-    flipped = write(tmp_path, "up.csv", "point_id x_px y_px\n" + "".join(
+    flipped = write(tmp_path, "physical.csv", "point_id x_px y_px\n" + "".join(
         f"{i} {float(x)!r} {512.0 - float(y)!r}\n" for i, (x, y) in zip(ids, xy, strict=True)))
-    common = ["--fov", 12, "--width-px", 512, "--mode", "faithful", "--json"]
-    _, out_down, _ = run_cli(capsys, "identify", XINGTU01, *common)
-    rc, out_up, err = run_cli(capsys, "identify", flipped, *common, "--y-up")
+    renamed = write(tmp_path, "other.csv", "point_id,x_px,y_px\n" + "".join(
+        f"{i},{float(x)!r},{float(y)!r}\n" for i, (x, y) in zip(ids, xy, strict=True)))
+    common = ["--catalog", "contest2019", "--fov", 12, "--width-px", 512, "--height-px", 512,
+              "--centre-px", 256, 256, "--json"]
+    _, out_contest, _ = run_cli(capsys, "identify", XINGTU01, *common)
+    rc, out_phys, err = run_cli(capsys, "identify", flipped, *common)
     assert rc == 0, err
-    down, up = json.loads(out_down), json.loads(out_up)
-    assert [s["star_id"] for s in up["stars"]] == [s["star_id"] for s in down["stars"]]
-    for k in ("ra_deg", "dec_deg", "roll_deg", "fitted_fov_deg"):
-        assert abs(up["attitude"][k] - down["attitude"][k]) < 1e-3, k
+    contest, phys = json.loads(out_contest), json.loads(out_phys)
+    assert contest["parity"] == "mirrored" and contest["mirrored"] and phys["parity"] == "physical"
+    assert phys["identified"] and not phys["mirrored"] and not phys["attitude"]["mirrored"]
+    assert [s["star_id"] for s in phys["stars"]] == [s["star_id"] for s in contest["stars"]]
+    for k in ("ra_deg", "dec_deg", "fitted_fov_deg"):
+        assert abs(phys["attitude"][k] - contest["attitude"][k]) < 1e-3, k
+    _, out, _ = run_cli(capsys, "identify", renamed, *common)
+    res = json.loads(out)
+    assert not res["identified"] and all(s["star_id"] == -1 for s in res["stars"])
+    for parity in ("mirrored", "auto"):
+        _, out, _ = run_cli(capsys, "identify", renamed, *common, "--parity", parity)
+        res = json.loads(out)
+        assert res["identified"] and res["mirrored"] and res["attitude"]["mirrored"], parity
+        assert [s["star_id"] for s in res["stars"]] == [s["star_id"] for s in contest["stars"]]
 
 
 @pytest.fixture(scope="module")
@@ -236,8 +258,8 @@ def test_cli_synthetic_sensor_map_truth(tmp_path, capsys, synthetic_map):
     xy, truth, boresight, true_fov = synthetic_map
     p = write(tmp_path, "synthetic.csv", "point_id,x_px,y_px\n" + "".join(
         f"S{i:02d},{x:.3f},{y:.3f}\n" for i, (x, y) in enumerate(xy)))
-    rc, out, err = run_cli(capsys, "identify", p, "--fov", 12, "--width-px", 512, "--mode", "faithful",
-                           "--json")
+    rc, out, err = run_cli(capsys, "identify", p, "--catalog", "contest2019", "--fov", 12, "--width-px", 512,
+                           "--mode", "faithful", "--json")
     assert rc == 0, err
     res = json.loads(out)
     labels = np.array([s["star_id"] for s in res["stars"]])
@@ -256,8 +278,8 @@ def test_cli_unidentifiable_map_exit_0_all_minus_one(tmp_path, capsys):
     p = write(tmp_path, "line.csv", "".join(f"L{i},{x},{y}\n" for i, (x, y) in enumerate(zip(xs, ys,
                                                                                                strict=True))))
     out_csv = tmp_path / "line_ids.csv"
-    rc, out, err = run_cli(capsys, "identify", p, "--fov", 12, "--width-px", 512, "--mode", "faithful",
-                           "--out", out_csv, "--plot", tmp_path / "line.png")
+    rc, out, err = run_cli(capsys, "identify", p, "--catalog", "contest2019", "--fov", 12, "--width-px", 512,
+                           "--mode", "faithful", "--out", out_csv, "--plot", tmp_path / "line.png")
     assert rc == 0, err
     assert any("not identified" in ln for ln in out.splitlines())
     rows = list(csv.DictReader(out_csv.open()))
@@ -287,6 +309,7 @@ def test_cli_unwritable_output(tmp_path, capsys):
     rc, out, err = run_cli(capsys, "identify", XINGTU01, "--fov", 12, "--mode", "faithful",
                            "--out", tmp_path / "no" / "such" / "dir.csv")
     assert rc == 2 and err.startswith("error: cannot write") and len(err.strip().splitlines()) == 1
+    assert out == ""  # refused before the work
 
 
 def test_guess_width():

@@ -1,0 +1,252 @@
+"""The frame pipeline (mvdt_jax.solve) and the CLI on images: synthetic star images with known truth,
+many files at once, WCS and centroid outputs, bad input, the chance test, the catalog depth rule; and,
+where ../shared is present, the real development frames."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+from astropy.io import fits
+from astropy.wcs import WCS
+
+import mvdt_jax as mj
+from mvdt_jax import cli
+from mvdt_jax.identify import trace_count
+from mvdt_jax.solve import (
+    Camera,
+    Frame,
+    SolveError,
+    Solver,
+    auto_mag_limit,
+    check_mag_limit,
+    coincidence_probability,
+    solve_frames,
+)
+
+REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_frames"
+W_PX, H_PX = 512, 384
+
+
+def render(xy_px, mags, rng, sigma_px=1.1, shape=(H_PX, W_PX)):
+    """A 16-bit star image: Gaussian PSFs at ``xy_px`` (0-based pixel centres), flux from ``mags``."""
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    img = 200.0 + rng.normal(0, 3.0, shape)
+    for (x, y), m in zip(xy_px, mags, strict=True):
+        flux = 4e4 * 10 ** (-0.4 * (m - 3.0))
+        img += flux / (2 * np.pi * sigma_px**2) * np.exp(-((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma_px**2))
+    return np.clip(img, 0, 65535).astype(np.uint16)
+
+
+@pytest.fixture(scope="module")
+def star_images(tmp_path_factory, db12):
+    """Three physical 512 x 384 frames of the sensor simulator (12 deg across the width), drawn as images,
+    with their truth; written as TIFFs."""
+    maps = mj.simulate(db12, 21, n_maps=24, protocol="sensor", width_px=W_PX, height_px=H_PX, noise_px=0.0)
+    xy, valid, truth = (np.asarray(a) for a in (maps.xy, maps.valid, maps.truth))
+    mag_of = dict(zip(np.asarray(db12.ids).tolist(), np.asarray(db12.magnitudes).tolist(), strict=True))
+    rng = np.random.default_rng(5)
+    folder = tmp_path_factory.mktemp("images")
+    out = []
+    for b in np.flatnonzero((valid.sum(1) >= 10) & (valid.sum(1) <= 30))[:3]:
+        p, t = xy[b][valid[b]], truth[b][valid[b]]
+        edge = (p[:, 0] > 4) & (p[:, 0] < W_PX - 5) & (p[:, 1] > 4) & (p[:, 1] < H_PX - 5)
+        p, t = p[edge], t[edge]
+        path = folder / f"frame{b}.tiff"
+        tifffile.imwrite(path, render(p, [mag_of[int(i)] for i in t], rng))
+        out.append((path, p, t))
+    return out
+
+
+def _labels_by_position(sol, frame_xy, truth_xy, truth_ids):
+    """Our labels moved onto the truth stars (nearest detection within 1 px)."""
+    d = np.hypot(*(frame_xy[:, None] - truth_xy[None]).transpose(2, 0, 1))
+    j = np.argmin(d, axis=1)
+    near = d[np.arange(len(frame_xy)), j] < 1.0
+    return sol.labels[near], truth_ids[j[near]]
+
+
+def test_cli_images_many_files_wcs_centroids(tmp_path, capsys, star_images):
+    paths = [str(p) for p, _, _ in star_images]
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n not an image")
+    out_csv, wcs_dir, cen_dir = tmp_path / "ids.csv", tmp_path / "wcs", tmp_path / "cen"
+    rc = cli.main(["identify", *paths, str(bad), "--catalog", "contest2019", "--fov", "12", "--out",
+                   str(out_csv), "--wcs", str(wcs_dir), "--save-centroids", str(cen_dir)])
+    out, err = capsys.readouterr()
+    assert rc == 2  # the broken file: one error line, the others identified
+    errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
+    assert len(errors) == 1 and "broken.png" in errors[0]
+    frame_lines = [ln for ln in out.splitlines() if ln.startswith("# ") and ".tiff:" in ln]
+    assert len(frame_lines) == 3 and all("identified" in ln and "not identified" not in ln for ln in frame_lines)
+    assert out.splitlines()[-1].startswith("# 3 of 3 frames identified")
+    import csv
+
+    rows = list(csv.DictReader(out_csv.open()))
+    assert list(rows[0])[:2] == ["file", "point_id"] and "flux" in rows[0]
+    for path, truth_xy, truth_ids in star_images:
+        mine = [r for r in rows if r["file"] == str(path)]
+        xy = np.array([[float(r["x_px"]), float(r["y_px"])] for r in mine])
+        lab = np.array([int(r["star_id"]) for r in mine])
+        d = np.hypot(*(xy[:, None] - truth_xy[None]).transpose(2, 0, 1))
+        j, near = np.argmin(d, axis=1), d.min(axis=1) < 0.5
+        assert near.mean() >= 0.9  # the detections are the stars, at their 0-based pixel positions
+        ok = near & (lab >= 0)
+        assert ok.sum() >= 0.8 * len(truth_ids) and np.all(lab[ok] == truth_ids[j[ok]])
+        # the WCS: astropy reads it, det CD > 0 (physical), and it puts the stars on their pixels
+        w = WCS(fits.getheader(wcs_dir / (path.stem + ".wcs")))
+        assert np.linalg.det(w.wcs.cd) > 0
+        cat = mj.load_catalog("contest2019")
+        k = cat.index_of(lab[ok])
+        px, py = w.all_world2pix(cat.ra_deg[k], cat.dec_deg[k], 0)
+        assert np.max(np.hypot(px - xy[ok, 0], py - xy[ok, 1])) < 0.5
+        # the saved centroids identify again from the CSV alone (its frame size travels with it)
+        saved = cen_dir / (path.stem + ".csv")
+        assert saved.read_text().startswith(f"{cli.FRAME_COMMENT} {W_PX} {H_PX}")
+        assert cli.main(["identify", str(saved), "--catalog", "contest2019", "--fov", "12", "--json"]) == 0
+        res = json.loads(capsys.readouterr()[0])
+        assert res["width_px"] == W_PX and res["height_px"] == H_PX and res["identified"]
+        assert [s["star_id"] for s in res["stars"]] == lab.tolist()
+
+
+def test_cli_image_plot_blank_and_mirrored_images(tmp_path, capsys, star_images):
+    path, truth_xy, _ = star_images[0]
+    png = tmp_path / "over.png"
+    assert cli.main(["identify", str(path), "--catalog", "contest2019", "--fov", "12", "--plot", str(png),
+                     "--json"]) == 0
+    res = json.loads(capsys.readouterr()[0])
+    assert res["identified"] and res["extraction"]["n_kept"] == res["n_points"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    blank = tmp_path / "blank.tiff"
+    tifffile.imwrite(blank, np.full((H_PX, W_PX), 300, np.uint16))
+    assert cli.main(["identify", str(blank), "--catalog", "contest2019", "--fov", "12"]) == 0
+    assert "not identified" in capsys.readouterr()[0]
+    mirrored = tmp_path / "mirrored.tiff"
+    tifffile.imwrite(mirrored, tifffile.imread(path)[:, ::-1])
+    assert cli.main(["identify", str(mirrored), "--catalog", "contest2019", "--fov", "12", "--json"]) == 0
+    res = json.loads(capsys.readouterr()[0])
+    assert not res["identified"] and res["attitude"] is None
+    assert all(s["star_id"] == -1 for s in res["stars"])
+
+
+def test_cli_version_and_output_checked_first(tmp_path, capsys, star_images):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr()[0].strip() == f"mvdt-jax {mj.__version__}"
+    path = str(star_images[0][0])
+    rc = cli.main(["identify", path, "--fov", "12", "--wcs", str(tmp_path / "no" / "dir" / "x.wcs")])
+    out, err = capsys.readouterr()
+    assert rc == 2 and out == "" and err.startswith("error: cannot write the WCS")
+    rc = cli.main(["identify", path, "--fov", "12", "--save-centroids", str(tmp_path / "c.csv"), "--catalog",
+                   "contest2019", "--json"])
+    assert rc == 0
+
+
+# ------------------------------------------------------------------------------- the library's pipeline
+
+
+def test_solver_compiles_once_and_equals_the_batch(db12, star_images):
+    from mvdt_jax.image import extract_centroids, read_image
+
+    frames = []
+    for path, _, _ in star_images:
+        c = extract_centroids(read_image(path))
+        frames.append(Frame(np.arange(len(c.flux)).astype(str), c.xy_px, c.flux, str(path)))
+    cam = Camera(12.0, W_PX, H_PX)
+    batch = solve_frames(frames, cam, catalog="contest2019", capacity=32)
+    solver = Solver(cam, catalog="contest2019", capacity=32)
+    first = solver.solve(frames[0].xy_px, flux=frames[0].flux)
+    n = trace_count()
+    again = [solver.solve(f.xy_px, flux=f.flux) for f in frames]
+    assert trace_count() == n  # one compilation for every frame of up to `capacity` points
+    for a, b in zip(again, batch, strict=True):
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert a.summary["identified"] and b.summary["identified"]
+    np.testing.assert_array_equal(first.labels, again[0].labels)
+    # more points than the capacity: the brightest kept when fluxes are given, an error otherwise
+    many = np.concatenate([frames[0].xy_px] * 3)
+    with pytest.raises(SolveError, match="capacity"):
+        Solver(cam, catalog="contest2019", capacity=8).solve(many)
+    small = Solver(cam, catalog="contest2019", capacity=8).solve(many, flux=np.arange(len(many)) + 1.0)
+    assert small.summary["n_points"] == 8
+
+
+def test_too_few_points_and_empty_frames(db12):
+    cam = Camera(12.0, W_PX, H_PX)
+    sols = solve_frames([Frame(np.array(["a", "b", "c"]), np.array([[10.0, 10], [100, 50], [300, 200]])),
+                         Frame(np.array([], str), np.zeros((0, 2)))], cam, catalog="contest2019")
+    for s in sols:
+        assert not s.summary["identified"] and s.att is None and s.wcs is None
+        assert "not identified" in s.summary["message"]
+
+
+def test_camera_and_depth_options():
+    for bad in (dict(fov_deg=-1, width_px=10, height_px=10), dict(fov_deg=12, width_px=0, height_px=10),
+                dict(fov_deg=12, width_px=10, height_px=10, parity="flipped"),
+                dict(fov_deg=12, width_px=10, height_px=10, centre_px=(1.0, np.nan))):
+        with pytest.raises(SolveError):
+            Camera(**bad).validate()
+    cam = Camera(11.4, 1024, 768)
+    assert cam.optical_centre_px == (511.5, 383.5)
+    assert abs(cam.focal_px - 512 / np.tan(np.radians(5.7))) < 1e-9
+    depths = [auto_mag_limit(n, cam) for n in (1, 15, 40, 60, 5000)]
+    assert depths == sorted(depths) and depths[0] == 6.0 and depths[-1] == 8.0
+    assert auto_mag_limit(59, cam) == 7.5  # the ESA frames: the depth that solves them
+    with pytest.raises(SolveError, match="fixed depth"):
+        check_mag_limit("contest2019", 7.0)
+    with pytest.raises(SolveError):
+        check_mag_limit("hipparcos", 40)
+    assert check_mag_limit("hipparcos", "auto") is None
+
+
+def test_coincidence_probability():
+    area = 1024 * 768
+    # a true solution: many stars within a pixel
+    assert coincidence_probability(60, 38, 50, 1.0, area) < 1e-100
+    # a chance one: a few matches at a few pixels among dense stars and points
+    assert coincidence_probability(59, 7, 48, 6.6, area) > 1e-4
+    assert coincidence_probability(60, 5, 48, 3.8, area) > 1e-4
+    assert coincidence_probability(10, 0, 10, 1.0, area) == 1.0
+
+
+def test_random_point_sets_are_not_identified():
+    """Random points in a frame, solved as real frames are (deep catalog, improved mode): none accepted."""
+    rng = np.random.default_rng(3)
+    cam = Camera(11.4, 1024, 768)
+    frames = [Frame(np.arange(n).astype(str), rng.uniform([0, 0], [1023, 767], (n, 2)))
+              for n in (20, 40, 60) * 4]
+    sols = solve_frames(frames, cam, catalog="hipparcos", mag_limit=7.5, capacity=64)
+    assert not any(s.summary["identified"] for s in sols)
+    assert all((s.labels == -1).all() for s in sols)
+
+
+# ------------------------------------------------------------------------------- the real frames
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data/real_frames is not here")
+def test_real_frames_with_only_catalog_and_fov(tmp_path, capsys):
+    """The development frames, with only --catalog hipparcos and a FOV 2 % off: every ESA frame and
+    every openstartracker frame solved; the openstartracker labels agree with astrometry.net's."""
+    from mvdt_jax.wcs import read_astrometry_net
+
+    esa = sorted(str(p) for p in (REAL / "esa_tetra3").glob("*.tiff"))
+    assert cli.main(["identify", *esa, "--catalog", "hipparcos", "--fov", str(11.4 * 1.02), "--json"]) == 0
+    docs = json.loads(capsys.readouterr()[0])
+    assert len(docs) == 4 and all(d["identified"] and d["n_identified"] >= 30 for d in docs)
+    ost = sorted(str(p) for p in (REAL / "openstartracker").glob("img*.png"))
+    assert cli.main(["identify", *ost, "--catalog", "hipparcos", "--fov", str(6.1 * 0.98), "--json"]) == 0
+    docs = json.loads(capsys.readouterr()[0])
+    cat = mj.load_catalog("hipparcos", mag_limit=8.0)
+    for d, path in zip(docs, ost, strict=True):
+        assert d["identified"] and not d["mirrored"]
+        an = read_astrometry_net(path.replace(".png", ".wcs"), path.replace(".png", ".corr"))
+        xy = np.array([[s["x_px"], s["y_px"]] for s in d["stars"]])
+        lab = np.array([s["star_id"] for s in d["stars"]])
+        for (fx, fy), (ra, dec) in zip(an.field_xy_px, an.index_radec_deg, strict=True):
+            i = int(np.argmin(np.hypot(xy[:, 0] - fx, xy[:, 1] - fy)))
+            if np.hypot(*(xy[i] - (fx, fy))) < 2 and lab[i] >= 0:
+                v = cat.unit_vectors[cat.index_of(np.array([lab[i]]))[0]]
+                sep = np.degrees(np.arccos(np.clip(v @ mj.geometry.radec_to_unit(ra, dec), -1, 1))) * 3600
+                assert sep < 10.0  # the same star as astrometry.net's
