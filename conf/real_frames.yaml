@@ -16,6 +16,7 @@ mode: improved
 parity: physical
 extraction: {threshold_sigma: 5.0, min_area_px: 5, max_sources: 60}
 fov_errors: [-0.02, 0.02]   # every camera solved again with its FOV off by these fractions
+wrong_fovs: [0.8, 1.25]     # ... and with a wrong FOV (these factors): each frame must come back not identified
 same_star_arcsec: 10.0  # a label and a reference star closer than this are the same star
 match_px: 2.0           # a reference's field star and one of our centroids closer than this are one detection
 peer: cedar             # cedar (cedar-solve in .venv-cedar or $MVDT_CEDAR_PYTHON) | none

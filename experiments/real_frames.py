@@ -239,6 +239,10 @@ def run_camera(name, spec, data_dir: Path, cfg, out_dir: Path) -> dict:
         s2 = solve_frames(frames, c2, **kw)
         robust[f"{float(err):+.0%}"] = [bool(s.summary["identified"]) and bool(np.all(
             (s.labels == o.labels) | (s.labels < 0) | (o.labels < 0))) for s, o in zip(s2, sols, strict=True)]
+    for factor in cfg["wrong_fovs"]:
+        c3 = Camera(cam.fov_deg * float(factor), w, h, parity=cam.parity)
+        robust[f"wrong FOV x{float(factor):g} identified"] = [bool(s.summary["identified"]) for s in
+                                                             solve_frames(frames, c3, **kw)]
     with tempfile.TemporaryDirectory() as tmp:
         back = []
         for f, c in zip(frames, cents, strict=True):
@@ -306,13 +310,15 @@ def write_summary(out_dir: Path, cams: list, cfg, env) -> None:
              f"commit {env.get('git_commit', '?')}.", "",
              "## Frames", "",
              "| camera | frame | detected / used | depth V | identified | labelled | boresight RA, Dec (deg) "
-             "| roll (deg) | fitted FOV (deg) | rms (px) | FOV -2 % / +2 % | from CSV |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| roll (deg) | fitted FOV (deg) | rms (px) | FOV -2 % / +2 %: same labels | FOV x0.8 / x1.25 "
+             "| from CSV |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in cams:
         for r in c["frames"]:
             a = r["attitude"]
             rb = r["fov_robust"]
-            fov = " / ".join("yes" if rb[k] else "no" for k in rb if k != "from_csv_same_labels")
+            fov = " / ".join("yes" if rb[k] else "no" for k in rb if k[0] in "+-")
+            wrong = " / ".join("accepted" if rb[k] else "no" for k in rb if k.startswith("wrong"))
             lines.append(
                 f"| {c['camera']} | {r['frame']} | {r['n_detected']} / {r['n_points']} | "
                 f"{r['mag_limit']:g} | "
@@ -321,7 +327,7 @@ def write_summary(out_dir: Path, cams: list, cfg, env) -> None:
                    f"{a['ra_deg']:.4f}, {a['dec_deg']:+.4f} | {a['roll_deg']:.3f} | "
                    f"{a['fitted_fov_deg']:.4f} | "
                    f"{a['rms_px']:.3f}")
-                + f" | {fov} | {'same labels' if rb['from_csv_same_labels'] else 'differ'} |")
+                + f" | {fov} | {wrong} | {'same labels' if rb['from_csv_same_labels'] else 'differ'} |")
     lines += ["", "## Against astrometry.net (openstartracker)", "",
               "Its `.corr` matches: a detection of ours within "
               f"{cfg['match_px']:g} px of one of its matched field stars, labelled with a catalog star more "

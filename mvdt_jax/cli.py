@@ -346,7 +346,8 @@ def _identify(args) -> int:
                                              "solving"):
         try:
             sols = solve_frames([it.frame for it, _ in members], cam, catalog=catalog,
-                                mag_limit=args.mag_limit, mode=args.mode, lam=lam, seed=args.seed)
+                                mag_limit=args.mag_limit, mode=args.mode, lam=lam, seed=args.seed,
+                                database_cache=None if args.no_cache else "auto")
         except SolveError as exc:
             raise CliError(str(exc)) from None
         for (it, notes), sol in zip(members, sols, strict=True):
@@ -495,8 +496,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "point_id,x_px,y_px,flux (several frames: a folder)")
     for sp in (d, i):
         sp.add_argument("--no-cache", action="store_true",
-                        help="do not keep compiled kernels between runs (default: kept in "
-                             "$MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/xla; "
+                        help="do not keep compiled kernels and guide databases between runs (default: "
+                             "kept in $MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/{xla,databases}; "
                              "MVDT_JAX_CACHE_DIR=0 turns it off)")
     return p
 

@@ -184,22 +184,20 @@ def check_mag_limit(catalog: str, mag_limit):
 
 
 @functools.lru_cache(maxsize=4)
-def catalog_database(catalog: str, fov_deg: float, mag_limit: float | None = None, skip_ranks: int = 4):
+def catalog_database(catalog: str, fov_deg: float, mag_limit: float | None = None, skip_ranks: int = 4,
+                     cache_dir="auto"):
     """``(Catalog, GuideDatabase)`` for a camera of horizontal field ``fov_deg``, kept in this process
-    (and on disk by :mod:`mvdt_jax.database_cache` where it is available)."""
+    and on disk (:func:`mvdt_jax.database_cache.load_or_build_database`; ``cache_dir=None``: not on
+    disk)."""
     from .catalog import load_catalog
-    from .database import build_database
+    from .database_cache import load_or_build_database
 
     try:
         cat = (load_catalog(catalog) if mag_limit is None
                else load_catalog(catalog, mag_limit=float(mag_limit)))
     except ImportError as exc:
         raise SolveError(f"catalog {catalog!r} is not available: {exc}") from None
-    try:
-        from .database_cache import load_or_build_database
-    except ImportError:
-        return cat, build_database(cat, fov_deg=fov_deg, skip_ranks=skip_ranks)
-    return cat, load_or_build_database(cat, fov_deg, skip_ranks=skip_ranks)
+    return cat, load_or_build_database(cat, fov_deg, skip_ranks=skip_ranks, cache_dir=cache_dir)
 
 
 # --------------------------------------------------------------------------- the pipeline
@@ -231,7 +229,7 @@ def _check_frames(frames: Sequence[Frame]) -> list:
 
 def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hipparcos", mag_limit=None,
                  mode: str = "improved", lam: int | None = None, seed: int = 0, capacity: int | None = None,
-                 overrides: dict | None = None) -> list[FrameSolution]:
+                 overrides: dict | None = None, database_cache="auto") -> list[FrameSolution]:
     """Identify frames of one camera and fit it to each: one identify call and one camera fit for all.
 
     Args:
@@ -244,6 +242,8 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
         capacity: static point capacity (default: the next power of two >= the largest frame, at
             least 16); a frame with more points raises.
         overrides: identifier config fields passed on (experiments only).
+        database_cache: where the guide database is kept on disk (``"auto"``, a folder, ``None``: not
+            kept; :mod:`mvdt_jax.database_cache`).
     Returns:
         one :class:`FrameSolution` per frame, in order.
     """
@@ -269,7 +269,7 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
     elif depth is None:
         depth_rule = "fixed"
     ranks = SPARSE["skip_ranks"] if mode == "improved" else 4
-    cat, db = catalog_database(catalog, float(camera.fov_deg), depth, ranks)
+    cat, db = catalog_database(catalog, float(camera.fov_deg), depth, ranks, database_cache)
     cap = _pad(int(counts.max())) if capacity is None else int(capacity)
     if counts.max() > cap:
         raise SolveError(f"a frame holds {int(counts.max())} points, more than the capacity {cap}")

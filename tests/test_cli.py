@@ -218,8 +218,8 @@ def test_cli_parity_of_the_contest_map_and_its_mirror(tmp_path, capsys):
     ids, xy = read_centroids(XINGTU01)
     flipped = write(tmp_path, "physical.csv", "point_id x_px y_px\n" + "".join(
         f"{i} {float(x)!r} {512.0 - float(y)!r}\n" for i, (x, y) in zip(ids, xy, strict=True)))
-    renamed = write(tmp_path, "other.csv", "point_id,x_px,y_px\n" + "".join(
-        f"{i},{float(x)!r},{float(y)!r}\n" for i, (x, y) in zip(ids, xy, strict=True)))
+    renamed = write(tmp_path, "other.csv", "point_id x_px y_px\n" + "".join(  # other bytes: not recognised
+        f"{i} {float(x)!r} {float(y)!r}\n" for i, (x, y) in zip(ids, xy, strict=True)))
     common = ["--catalog", "contest2019", "--fov", 12, "--width-px", 512, "--height-px", 512,
               "--centre-px", 256, 256, "--json"]
     _, out_contest, _ = run_cli(capsys, "identify", XINGTU01, *common)
@@ -258,8 +258,9 @@ def test_cli_synthetic_sensor_map_truth(tmp_path, capsys, synthetic_map):
     xy, truth, boresight, true_fov = synthetic_map
     p = write(tmp_path, "synthetic.csv", "point_id,x_px,y_px\n" + "".join(
         f"S{i:02d},{x:.3f},{y:.3f}\n" for i, (x, y) in enumerate(xy)))
+    # the simulator's optical axis is at (W/2, H/2) of its coordinates (0 = the frame's edge)
     rc, out, err = run_cli(capsys, "identify", p, "--catalog", "contest2019", "--fov", 12, "--width-px", 512,
-                           "--mode", "faithful", "--json")
+                           "--centre-px", 256, 256, "--mode", "faithful", "--json")
     assert rc == 0, err
     res = json.loads(out)
     labels = np.array([s["star_id"] for s in res["stars"]])
