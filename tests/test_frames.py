@@ -2,6 +2,7 @@
 many files at once, WCS and centroid outputs, bad input, the chance test, the catalog depth rule; and,
 where ../shared is present, the real development frames."""
 
+import csv
 import json
 from pathlib import Path
 
@@ -79,10 +80,8 @@ def test_cli_images_many_files_wcs_centroids(tmp_path, capsys, star_images):
     errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "broken.png" in errors[0]
     frame_lines = [ln for ln in out.splitlines() if ln.startswith("# ") and ".tiff:" in ln]
-    assert len(frame_lines) == 3 and all("identified" in ln and "not identified" not in ln for ln in frame_lines)
+    assert len(frame_lines) == 3 and not any("not identified" in ln for ln in frame_lines)
     assert out.splitlines()[-1].startswith("# 3 of 3 frames identified")
-    import csv
-
     rows = list(csv.DictReader(out_csv.open()))
     assert list(rows[0])[:2] == ["file", "point_id"] and "flux" in rows[0]
     for path, truth_xy, truth_ids in star_images:
