@@ -14,6 +14,7 @@ stars of an image; ``mj.Solver(mj.Camera(fov_deg, width_px, height_px), catalog=
 
 from .catalog import Catalog, load_catalog
 from .database import GuideDatabase, build_database
+from .database_cache import load_or_build_database
 from .identify import SVST_SI, Identification, MVDTConfig, identify
 from .metrics import evaluate, map_success, star_accuracy, wilson_interval, wrong_id_rate
 from .simulate import StarMaps, simulate
@@ -24,12 +25,14 @@ __version__ = "0.1.0"
 __all__ = [
     "Camera", "Catalog", "Centroids", "Frame", "FrameSolution", "GuideDatabase", "Identification",
     "MVDTConfig", "SVST_SI", "Solver", "StarMaps", "build_database", "evaluate", "extract_centroids",
-    "identify", "load_catalog", "map_success", "read_image", "simulate", "solve_frames", "star_accuracy",
-    "tan_wcs_header", "wilson_interval", "wrong_id_rate",
+    "identify", "load_catalog", "load_or_build_database", "map_success", "read_image", "simulate",
+    "solve_frames", "star_accuracy", "tan_wcs_header", "wilson_interval", "write_centroids_csv",
+    "wrong_id_rate", "ImageError",
 ]
 
 # image and WCS input/output pull in sep and astropy: imported on first use
-_LAZY = {"extract_centroids": "image", "read_image": "image", "Centroids": "image", "tan_wcs_header": "wcs"}
+_LAZY = {"extract_centroids": "image", "read_image": "image", "Centroids": "image", "ImageError": "image",
+         "write_centroids_csv": "image", "tan_wcs_header": "wcs"}
 
 
 def __getattr__(name):

@@ -10,9 +10,10 @@ Protocols (SPEC "Simulation protocols"):
   horizontal field ``fov_deg`` on a ``width_px`` x ``height_px`` pixel grid (square by default), the
   optical axis at the frame centre; pixel coordinates from the top-left corner, x to the right, y
   growing downwards, looking out along the boresight: a physical camera image (parity
-  ``"physical"``, SPEC "Parity"), not its mirror image; Gaussian centroid noise ``noise_px``; stars
-  closer than ``merge_px`` merged into the brighter (flux-weighted centroid, the brighter id); ``phi``
-  missing stars; ``sigma`` false stars uniform in the frame.
+  ``"physical"``, SPEC "Parity"), not its mirror image; the frame spans ``[0, W) x [0, H)`` with the
+  optical axis at ``(W/2, H/2)`` (pass that as ``optical_centre``); Gaussian centroid noise
+  ``noise_px``; stars closer than ``merge_px`` merged into the brighter (flux-weighted centroid, the
+  brighter id); ``phi`` missing stars; ``sigma`` false stars uniform in the frame.
 
 Every map is padded to ``n_max`` points, valid points first in random order; a map with more than
 ``n_max`` points raises instead of being truncated.
