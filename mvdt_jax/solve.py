@@ -369,7 +369,9 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, n_labelled
         radius_px = max(CHANCE_RADIUS_MIN_PX, CHANCE_RADIUS_RMS * rms_px)
         chance = coincidence_probability(n, n_labelled, n_cat, radius_px,
                                          float(camera.width_px) * float(camera.height_px))
-    if chance is not None and chance > MAX_FALSE_ALARM:
+    # improved mode rejects a solution that could be chance; faithful mode (the paper, which rejects
+    # nothing) keeps it and flags it implausible
+    if chance is not None and chance > MAX_FALSE_ALARM and mode == "improved":
         message = (f"not identified: {n_labelled} matches at {rms_px:.2f} px RMS among {n_cat} catalog stars "
                    f"in the frame could be chance (false-alarm probability {chance:.1e} > "
                    f"{MAX_FALSE_ALARM:g})")
@@ -396,7 +398,11 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, n_labelled
     if ok:
         rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
         fov_dev = float(att.fov_deg) / float(camera.fov_deg) - 1.0
-        plausible = rms_px <= WARN_RMS_PX and abs(fov_dev) <= WARN_FOV_DEVIATION
+        plausible = (rms_px <= WARN_RMS_PX and abs(fov_dev) <= WARN_FOV_DEVIATION
+                     and chance <= MAX_FALSE_ALARM)
+        if chance > MAX_FALSE_ALARM:
+            notes.append(f"{n_labelled} matches at {rms_px:.2f} px RMS could be chance (false-alarm "
+                         f"probability {chance:.1e}): the labels are probably wrong")
         if rms_px > WARN_RMS_PX:
             notes.append(f"residual RMS {rms_px:.1f} px is large: some labels are probably wrong")
         if abs(fov_dev) > WARN_FOV_DEVIATION:
