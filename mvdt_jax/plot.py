@@ -82,9 +82,12 @@ def plot_identification(path, point_ids, xy_px, labels, solution_summary, att, c
                    linewidths=0.8, label="detected, not identified")
         ax.scatter(xy_px[ok, 0], xy_px[ok, 1], s=70, marker="o", facecolors="none", edgecolors="tab:red",
                    linewidths=1.0, label="identified")
+        from matplotlib import patheffects
+
+        outline = [patheffects.withStroke(linewidth=2.0, foreground="black")]
         for (x, y), lab in zip(xy_px[ok], labels[ok], strict=True):
-            ax.annotate(str(int(lab)), (x, y), xytext=(6, 4), textcoords="offset points", fontsize=7,
-                        color="tab:red")
+            ax.annotate(str(int(lab)), (x, y), xytext=(6, 4), textcoords="offset points", fontsize=7.5,
+                        color="yellow", path_effects=outline)
         ax.legend(loc="lower right", fontsize=7, framealpha=0.7)
         ax.set_title(title, fontsize=9)
     else:
