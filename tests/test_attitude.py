@@ -31,7 +31,7 @@ def sensor_case(db, cat, seed, n_maps):
     """Noise-free sensor-protocol maps as fit inputs: (xy right-handed px [B,N,2], v [B,N,3], w [B,N],
     truth dict)."""
     maps = mj.simulate(db, seed, n_maps=n_maps, protocol="sensor", noise_px=0.0, width_px=W_PX)
-    xy = np.array(maps.xy, np.float64) * np.array([1.0, -1.0])  # rows grow down -> right-handed
+    xy = np.array(maps.xy, np.float64)  # a physical frame: (x right, y down) is right-handed as it is
     truth = np.asarray(maps.truth)
     w = (truth >= 0) & np.asarray(maps.valid)
     v = np.where(w[..., None], cat.unit_vectors[cat.index_of(np.maximum(truth, 0))], 0.0)
@@ -43,7 +43,7 @@ def sensor_case(db, cat, seed, n_maps):
     ey = -np.sin(roll)[:, None] * e1 + np.cos(roll)[:, None] * e2
     rot = np.stack([ex, ey, b], axis=-1)  # camera -> sky, columns = camera axes
     info = dict(rotation=rot, boresight=b, roll_deg=np.degrees(roll) % 360.0,
-                f_px=np.asarray(maps.info["f_px"], np.float64), centre=np.array([W_PX / 2, -W_PX / 2]))
+                f_px=np.asarray(maps.info["f_px"], np.float64), centre=np.array([W_PX / 2, W_PX / 2]))
     return xy, v, w.astype(np.float64), info
 
 
@@ -273,7 +273,8 @@ def test_degenerate_inputs_not_ok_and_finite(clean, fit_centre):
 
 def test_mirrored_map_gives_large_residuals(clean):
     xy, v, w, tr = clean
-    att = fit_attitude(xy * np.array([1.0, -1.0]), v, w, width=W_PX, centre_xy=-tr["centre"])  # wrong parity
+    flip = np.array([1.0, -1.0])  # the mirror image (wrong parity), its centre mirrored with it
+    att = fit_attitude(xy * flip, v, w, width=W_PX, centre_xy=tr["centre"] * flip)
     px = np.asarray(att.plate_scale_arcsec)
     assert np.median(np.asarray(att.rms_arcsec) / px) > 20  # tens of pixels: unmistakable
 
@@ -378,7 +379,7 @@ def test_one_map_inside_user_jit_vmap_equals_batched(noisy):
     @jax.jit
     def user_kernel(xy, v, w):
         return jax.vmap(lambda a, b, c: fit_attitude_one(a, b, c, width=512.0,
-                                                         centre_xy=jnp.array([256.0, -256.0])))(xy, v, w)
+                                                         centre_xy=jnp.array([256.0, 256.0])))(xy, v, w)
 
     a = user_kernel(xy32, v32, w32)
     b = fit_attitude(xy, v, w, width=W_PX, centre_xy=tr["centre"])
