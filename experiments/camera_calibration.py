@@ -1,0 +1,169 @@
+"""What real cameras see, measured on the development frames: the numbers a camera preset is fitted to.
+
+    python experiments/camera_calibration.py        # -> results/tables/camera_calibration.{md,json}
+
+For each camera of ``conf/real_frames.yaml`` the frames are solved as ``experiments/real_frames.py``
+solves them (sep centroids, improved MVDT-SI, automatic depth), and the Hipparcos stars to V <= 9
+(``SKY_MAG``) are projected through each frame's fitted camera. A catalog star "is detected" when a
+centroid lies within ``MATCH_PX`` of it. Measured per camera:
+
+- detections per frame (every one sep finds, before the CLI keeps the 60 brightest); the fraction of
+  detections within ``MATCH_PX`` of a catalog star of V <= 6, 6.5, 7, 7.5, 8 (how much of what the
+  camera sees a catalog of that depth holds);
+- detection probability against V (0.25 mag bins) and a logistic fit ``1 / (1 + exp((V - m50) / w))``
+  (maximum likelihood over the stars in the frames, ``edge_px`` from the border);
+- centroid residuals of the labelled stars after the fit (RMS, px), and their growth with V;
+- detections within ``MATCH_PX`` of no Hipparcos star (an upper bound on false detections: the stars
+  fainter than Hipparcos's completeness are in it too).
+
+Hipparcos is complete to about V = 8; the detection probability beyond it is that of the stars
+Hipparcos has, and the unmatched fraction is an upper bound.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax still wins over the checkout
+    sys.path.append(str(ROOT))
+
+import numpy as np  # noqa: E402
+
+import mvdt_jax as mj  # noqa: E402
+from experiments.records import environment  # noqa: E402
+from mvdt_jax.attitude import project_catalog  # noqa: E402
+from mvdt_jax.image import extract_centroids, read_image  # noqa: E402
+from mvdt_jax.solve import Camera, Frame, solve_frames  # noqa: E402
+
+SKY_MAG = 9.0
+MATCH_PX = 2.0
+EDGE_PX = 5.0
+DEPTHS = (6.0, 6.5, 7.0, 7.5, 8.0)
+BIN_MAG = 0.25
+MAX_SOURCES = 60  # the CLI's default: the brightest kept for the identification
+
+
+def fit_logistic(mags, detected) -> tuple:
+    """Maximum-likelihood ``(m50, width)`` of ``P(detected | V) = 1 / (1 + exp((V - m50) / width))``."""
+    from scipy.optimize import minimize
+
+    m = np.asarray(mags, np.float64)
+    d = np.asarray(detected, bool)
+
+    def nll(p):
+        z = (m - p[0]) / max(p[1], 1e-3)
+        return float(np.sum(np.where(d, np.logaddexp(0.0, z), np.logaddexp(0.0, -z))))
+
+    res = minimize(nll, x0=[float(np.median(m)), 0.3], method="Nelder-Mead")
+    return float(res.x[0]), float(abs(res.x[1]))
+
+
+def frame_census(sol, frame: Frame, sky, cam: Camera) -> dict:
+    """The sky stars the fitted camera puts in the frame and which of them a centroid lies on."""
+    mirrored = bool(sol.summary["mirrored"])
+    pxy, front = project_catalog(sol.att, np.asarray(sky.unit_vectors, np.float32))
+    pxy, front = np.asarray(pxy, np.float64), np.asarray(front, bool)
+    if mirrored:
+        pxy = pxy * np.array([1.0, -1.0])
+    inside = (front & (pxy[:, 0] >= EDGE_PX) & (pxy[:, 0] <= cam.width_px - 1 - EDGE_PX)
+              & (pxy[:, 1] >= EDGE_PX) & (pxy[:, 1] <= cam.height_px - 1 - EDGE_PX))
+    sxy, smag = pxy[inside], sky.magnitudes[inside]
+    xy = np.asarray(frame.xy_px)
+    d = (np.hypot(*(xy[:, None, :] - sxy[None, :, :]).transpose(2, 0, 1)) if len(sxy)
+         else np.zeros((len(xy), 0)))
+    star_detected = (d.min(axis=0) <= MATCH_PX) if len(xy) else np.zeros(len(sxy), bool)
+    det_near = d <= MATCH_PX
+    # each detection's brightest catalog star within the radius (inf: none)
+    det_mag = np.where(det_near, smag[None, :], np.inf).min(axis=1) if len(sxy) else np.full(len(xy), np.inf)
+    return {"star_mag": smag, "star_detected": star_detected, "det_mag": det_mag}
+
+
+def measure_camera(name, spec, data_dir: Path) -> dict:
+    paths = sorted(glob.glob(str(data_dir / spec["pattern"])))
+    frames, everything, shapes = [], [], set()
+    for p in paths:
+        img = read_image(p)
+        shapes.add(img.shape)
+        c = extract_centroids(img, max_sources=None)  # every detection for the census ...
+        everything.append(Frame(np.arange(1, len(c.flux) + 1).astype(str), c.xy_px, c.flux, p))
+        k = min(len(c.flux), MAX_SOURCES)  # ... the brightest, as the CLI keeps them, for the solution
+        frames.append(Frame(everything[-1].point_ids[:k], c.xy_px[:k], c.flux[:k], p))
+    (h, w), = shapes
+    cam = Camera(float(spec["fov_deg"]), int(w), int(h))
+    sols = solve_frames(frames, cam, catalog="hipparcos")
+    sky = mj.load_catalog("hipparcos", mag_limit=SKY_MAG)
+    star_mag, star_det, det_mag, resid, n_det = [], [], [], [], []
+    for sol, fa in zip(sols, everything, strict=True):
+        if sol.att is None:
+            continue
+        c = frame_census(sol, fa, sky, cam)
+        star_mag.append(c["star_mag"])
+        star_det.append(c["star_detected"])
+        det_mag.append(c["det_mag"])
+        n_det.append(len(fa.xy_px))
+        r = sol.residual_arcsec[sol.labels >= 0] / sol.summary["attitude"]["plate_scale_arcsec_per_px"]
+        resid.append(r)
+    star_mag, star_det = np.concatenate(star_mag), np.concatenate(star_det)
+    det_mag, resid = np.concatenate(det_mag), np.concatenate(resid)
+    m50, width = fit_logistic(star_mag, star_det)
+    edges = np.arange(4.0, SKY_MAG + 1e-9, BIN_MAG)
+    idx = np.digitize(star_mag, edges) - 1
+    curve = [{"mag_lo": float(edges[i]), "mag_hi": float(edges[i] + BIN_MAG), "n": int(np.sum(idx == i)),
+              "detected": float(np.mean(star_det[idx == i])) if np.any(idx == i) else None}
+             for i in range(len(edges) - 1)]
+    return {
+        "camera": name, "width_px": int(w), "height_px": int(h), "fov_deg": cam.fov_deg,
+        "n_frames": len(frames), "n_solved": len(n_det),
+        "detections_per_frame": n_det,
+        "fraction_in_catalog": {f"{d:g}": float(np.mean(det_mag <= d)) for d in DEPTHS},
+        "fraction_near_no_hipparcos_star": float(np.mean(~np.isfinite(det_mag))),
+        "detect_mag50": m50, "detect_width_mag": width,
+        "centroid_rms_px": float(np.sqrt(np.mean(resid**2))) if len(resid) else None,
+        "detection_curve": curve,
+    }
+
+
+def write_table(out: Path, cams: list, env: dict) -> None:
+    lines = ["# Camera calibration: what the development frames show", "",
+             "Regenerate: `python experiments/camera_calibration.py`. Frames of "
+             "`../shared/data/real_frames`, solved as in `experiments/real_frames.py`; Hipparcos to V <= "
+             f"{SKY_MAG:g} projected through each fitted camera; a star is detected when a centroid lies "
+             f"within {MATCH_PX:g} px. Commit {env.get('git_commit', '?')}.", "",
+             "| camera | frames solved | detections / frame | in catalog at V <= "
+             + " / ".join(f"{d:g}" for d in DEPTHS) + " | near no Hipparcos star | detection m50, width (V) | centroid RMS (px) |",
+             "|---|---|---|---|---|---|---|"]
+    for c in cams:
+        fr = " / ".join(f"{100 * c['fraction_in_catalog'][f'{d:g}']:.0f} %" for d in DEPTHS)
+        lines.append(f"| {c['camera']} | {c['n_solved']} of {c['n_frames']} | "
+                     f"{min(c['detections_per_frame'])}–{max(c['detections_per_frame'])} | {fr} | "
+                     f"{100 * c['fraction_near_no_hipparcos_star']:.0f} % | {c['detect_mag50']:.2f}, "
+                     f"{c['detect_width_mag']:.2f} | {c['centroid_rms_px']:.3f} |")
+    out.with_suffix(".md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    out.with_suffix(".json").write_text(json.dumps({"environment": env, "cameras": cams}, indent=1) + "\n",
+                                        encoding="utf-8")
+
+
+def main() -> list:
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "real_frames.yaml"), resolve=False)
+    data_dir = ROOT.parent / "shared" / "data" / "real_frames"
+    if not data_dir.is_dir():
+        print(f"error: no real frames at {data_dir}", file=sys.stderr)
+        sys.exit(2)
+    cams = [measure_camera(n, s, data_dir) for n, s in cfg["cameras"].items()]
+    out = ROOT / "results" / "tables" / "camera_calibration"
+    write_table(out, cams, environment())
+    print(f"wrote {out.with_suffix('.md')}")
+    for c in cams:
+        print(c["camera"], {k: c[k] for k in ("detect_mag50", "detect_width_mag", "centroid_rms_px",
+                                            "fraction_in_catalog", "fraction_near_no_hipparcos_star")})
+    return cams
+
+
+if __name__ == "__main__":
+    main()
