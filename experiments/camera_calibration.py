@@ -134,7 +134,8 @@ def write_table(out: Path, cams: list, env: dict) -> None:
              f"{SKY_MAG:g} projected through each fitted camera; a star is detected when a centroid lies "
              f"within {MATCH_PX:g} px. Commit {env.get('git_commit', '?')}.", "",
              "| camera | frames solved | detections / frame | in catalog at V <= "
-             + " / ".join(f"{d:g}" for d in DEPTHS) + " | near no Hipparcos star | detection m50, width (V) | centroid RMS (px) |",
+             + " / ".join(f"{d:g}" for d in DEPTHS)
+             + " | near no Hipparcos star | detection m50, width (V) | centroid RMS (px) |",
              "|---|---|---|---|---|---|---|"]
     for c in cams:
         fr = " / ".join(f"{100 * c['fraction_in_catalog'][f'{d:g}']:.0f} %" for d in DEPTHS)
