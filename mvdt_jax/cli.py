@@ -371,9 +371,9 @@ def _identify(args) -> int:
         if many and solved:
             n_ok = sum(bool(s.summary["identified"]) for _, s in solved)
             ext = [it.extract_s for it, _ in solved if it.centroids is not None]
-            per_frame_ms = 1e3 * t_solve / len(solved)
-            print(f"# {n_ok} of {len(solved)} frames identified; identification {per_frame_ms:.1f} ms per "
-                  "frame in batch" + (f", extraction {1e3 * np.mean(ext):.1f} ms per image" if ext else ""))
+            print(f"# {n_ok} of {len(solved)} frames identified; identification {t_solve:.2f} s for the "
+                  f"{len(solved)} (guide database and compilation included)"
+                  + (f"; extraction {1e3 * np.mean(ext):.1f} ms per image" if ext else ""))
         if not args.out and solved:
             import csv
 
