@@ -29,6 +29,8 @@ class Catalog:
         unit_vectors: ``[K, 3] float64`` J2000 unit vectors.
         magnitudes: ``[K] float64`` visual magnitude (smaller = brighter).
         info: free-form provenance (which magnitude, epoch, limit, source).
+        colour_bv: optional ``[K] float64`` Johnson B-V colour (NaN where the catalog has none;
+            ``None``: the catalog carries no colours, as contest2019). Used by the camera simulator.
     """
 
     name: str
@@ -36,6 +38,7 @@ class Catalog:
     unit_vectors: np.ndarray
     magnitudes: np.ndarray
     info: dict = field(default_factory=dict)
+    colour_bv: np.ndarray | None = None
 
     def __post_init__(self):
         k = len(self.ids)
@@ -48,6 +51,9 @@ class Catalog:
             raise ValueError(f"catalog '{self.name}': star ids are not unique")
         if not (np.all(np.isfinite(self.unit_vectors)) and np.all(np.isfinite(self.magnitudes))):
             raise ValueError(f"catalog '{self.name}': non-finite positions or magnitudes")
+        if self.colour_bv is not None and np.shape(self.colour_bv) != (k,):
+            raise ValueError(f"catalog '{self.name}': colour_bv {np.shape(self.colour_bv)} does not agree "
+                             f"with ids [{k}]")
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -152,6 +158,7 @@ def load_hipparcos(mag_limit: float = 6.0, epoch_yr: float = 2000.0, magnitude: 
     keep = np.isfinite(mag) & (mag <= mag_limit)
     df = df[keep]
     mag = mag[keep]
+    colour_bv = df["b_v"].to_numpy(dtype=np.float64)  # NaN where hip2 has no B-V
     ra = df["ra_rad"].to_numpy(dtype=np.float64)
     dec = df["dec_rad"].to_numpy(dtype=np.float64)
     v = radec_to_unit(np.rad2deg(ra), np.rad2deg(dec))
@@ -173,6 +180,7 @@ def load_hipparcos(mag_limit: float = 6.0, epoch_yr: float = 2000.0, magnitude: 
             "epoch": float(epoch_yr),
             "n_stars": int(len(df)),
         },
+        colour_bv=colour_bv,
     )
 
 

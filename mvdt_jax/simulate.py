@@ -14,6 +14,11 @@ Protocols (SPEC "Simulation protocols"):
   optical axis at ``(W/2, H/2)`` (pass that as ``optical_centre``); Gaussian centroid noise
   ``noise_px``; stars closer than ``merge_px`` merged into the brighter (flux-weighted centroid, the
   brighter id); ``phi`` missing stars; ``sigma`` false stars uniform in the frame.
+- ``camera`` (camera-realistic, :mod:`mvdt_jax.camera_sim`): a deep SKY catalog seen through a
+  :class:`~mvdt_jax.camera_sim.CameraModel` (soft detection limit, magnitude and colour scatter, flux-
+  dependent centroid noise, radial distortion, false detections as a rate, chained merging, the
+  brightest ``max_detections`` kept), labelled with the guide database's ids; same frame conventions
+  as ``sensor``. ``sigma``/``phi`` must be 0 (the camera model sets false and missing stars).
 
 Every map is padded to ``n_max`` points, valid points first in random order; a map with more than
 ``n_max`` points raises instead of being truncated.
@@ -30,7 +35,7 @@ import numpy as np
 
 from .database import GuideDatabase
 
-PROTOCOLS = ("paper", "sensor")
+PROTOCOLS = ("paper", "sensor", "camera")
 
 
 class StarMaps(NamedTuple):
@@ -38,10 +43,13 @@ class StarMaps(NamedTuple):
 
     xy ``[B, N, 2] float32``: centroids (paper: tangent units x scale; sensor: pixels, x right, y down);
     valid ``[B, N] bool``; truth ``[B, N] int32``: catalog id, ``-1`` false star (also on padding);
-    parity: ``"physical"`` for both protocols (pass it to :func:`mvdt_jax.identify`; a mirrored data
+    parity: ``"physical"`` for every protocol (pass it to :func:`mvdt_jax.identify`; a mirrored data
     set such as the contest2019 maps says ``"mirrored"``);
     info: per-map ground truth, ``[B]`` / ``[B, 3]`` arrays (paper: ``centre_id``, ``scale``,
-    ``rotation_rad``; sensor: ``boresight``, ``roll_rad``, ``f_px``).
+    ``rotation_rad``; sensor: ``boresight``, ``roll_rad``, ``f_px``; camera: those of sensor plus the
+    per-point ``kind [B, N] int8`` (0 padding, 1 guide star, 2 real star not in the guide catalog,
+    3 false detection, 4 merged blend), ``mag_inst [B, N]``, ``flux [B, N]`` and the per-map counts
+    ``n_in_frame``, ``n_detected``, ``n_false``: see :func:`mvdt_jax.camera_sim.simulate_camera`).
     """
 
     xy: jax.Array
@@ -187,7 +195,8 @@ def _check_count(name, value):
 
 def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper", sigma: int = 0,
              phi: int = 0, n_max: int | None = None, *, width_px: int = 1024, height_px: int | None = None,
-             noise_px: float = 0.5, merge_px: float = 2.0, n_candidates: int | None = None) -> StarMaps:
+             noise_px: float = 0.5, merge_px: float = 2.0, n_candidates: int | None = None,
+             camera=None, sky=None) -> StarMaps:
     """Simulate ``n_maps`` star maps of ``db``'s FOV.
 
     Args:
@@ -200,6 +209,10 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
             ``db`` spans the width; ``height_px`` defaults to ``width_px``, and must not exceed it: the
             database covers a square field; ``n_candidates``: how many catalog stars a frame may hold
             before merging; default capacity + 16).
+        camera, sky: camera protocol only: a :class:`~mvdt_jax.camera_sim.CameraModel` (or a preset
+            name of ``conf/camera/``) and the sky :class:`~mvdt_jax.catalog.Catalog` it sees; there
+            ``n_max`` defaults to ``camera.max_detections`` and ``n_candidates`` is the number of sky
+            stars a frame may hold (default: the most any frame can hold).
     Returns:
         :class:`StarMaps` with ``xy [B, n_max, 2]``, ``valid [B, n_max]``, ``truth [B, n_max]``.
     """
@@ -210,6 +223,13 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
         raise ValueError("n_maps must be >= 1")
     sigma = _check_count("sigma", sigma)
     phi = _check_count("phi", phi)
+    if protocol == "camera":
+        if sigma or phi:
+            raise ValueError("protocol='camera' takes its false and missing stars from the camera model "
+                             "(false_rate, detect_mag50): sigma and phi must be 0")
+        from .camera_sim import simulate_camera
+
+        return simulate_camera(db, key, n_maps, camera=camera, sky=sky, n_max=n_max, n_sky_cand=n_candidates)
     if n_max is None:
         n_max = db.capacity + sigma
     n_max = _check_count("n_max", n_max)
