@@ -9,12 +9,14 @@ defaults:
   - catalog: contest2019
   - algorithm: mvdt
   - grid: table3
+  - camera: generic      # conf/camera/: used by protocol=camera only
   - override hydra/launcher: joblib_serial   # conf/hydra/launcher/: joblib, n_jobs=1
 
 fov: 12              # square field side in degrees (> 0); the paper uses 12 and 16 (20 for real maps)
 lambda: N            # reference stars per map: an integer >= 1, or N (every star)
 mode: faithful       # faithful | improved
-protocol: paper      # paper | sensor (SPEC "Simulation protocols")
+protocol: paper      # paper | sensor (SPEC "Simulation protocols") | camera (conf/camera/, grid=depth)
+sky_mag: 9.0         # protocol=camera: the sky the camera sees, Hipparcos to this V
 n_maps: 1000         # simulated maps per cell
 batch_size: 250      # maps per identify call (fixed shape: one compilation per run)
 seed: 0              # cell (sigma, phi) uses fold_in(fold_in(PRNGKey(seed), sigma), phi)

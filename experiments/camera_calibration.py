@@ -22,6 +22,7 @@ Hipparcos has, and the unmatched fraction is an upper bound.
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import sys
@@ -45,6 +46,7 @@ EDGE_PX = 5.0
 DEPTHS = (6.0, 6.5, 7.0, 7.5, 8.0)
 BIN_MAG = 0.25
 MAX_SOURCES = 60  # the CLI's default: the brightest kept for the identification
+CENSUS_DETECTIONS = 400  # the simulated census keeps every detection up to this many
 
 
 def fit_logistic(mags, detected) -> tuple:
@@ -127,7 +129,37 @@ def measure_camera(name, spec, data_dir: Path) -> dict:
     }
 
 
-def write_table(out: Path, cams: list, env: dict) -> None:
+def simulate_preset(name: str, n_frames: int = 500, seed: int = 0) -> dict:
+    """The same statistics from ``n_frames`` frames of the camera preset ``name`` (protocol="camera"):
+    detections per frame and the fraction of detections whose star a catalog of each depth holds (a
+    guide catalog to V <= 8 gives each detection's star and magnitude; blends count their brightest
+    star; false detections and stars beyond V = 8 are in no catalog)."""
+    from mvdt_jax.camera_sim import load_camera_preset
+    from mvdt_jax.database_cache import load_or_build_database
+
+    # every detection (no brightest-K cut), as the census of the real frames counts them
+    cam = dataclasses.replace(load_camera_preset(name), max_detections=CENSUS_DETECTIONS)
+    sky = mj.load_catalog("hipparcos", mag_limit=SKY_MAG)
+    guide = mj.load_catalog("hipparcos", mag_limit=max(DEPTHS))
+    db = load_or_build_database(guide, float(cam.fov_deg), cache_dir=None)
+    maps = mj.simulate(db, seed, n_maps=n_frames, protocol="camera", camera=cam, sky=sky,
+                       n_max=CENSUS_DETECTIONS)
+    valid, truth = np.asarray(maps.valid), np.asarray(maps.truth)
+    kind = np.asarray(maps.info["kind"])
+    mag = np.full(truth.shape, np.inf)
+    has = valid & (truth >= 0)
+    mag[has] = guide.magnitudes[guide.index_of(truth[has])]
+    n_det = valid.sum(axis=1)
+    return {
+        "camera": name, "n_frames": n_frames, "detections_per_frame": n_det.tolist(),
+        "fraction_in_catalog": {f"{d:g}": float(np.sum(valid & (mag <= d)) / valid.sum()) for d in DEPTHS},
+        "fraction_false": float(np.sum(valid & (kind == 3)) / valid.sum()),
+        "detect_mag50": cam.detect_mag50, "detect_width_mag": cam.detect_width_mag,
+        "centroid_noise_px": cam.centroid_noise_px, "centroid_ref_mag": cam.centroid_ref_mag,
+    }
+
+
+def write_table(out: Path, cams: list, env: dict, sims: list | None = None) -> None:
     lines = ["# Camera calibration: what the development frames show", "",
              "Regenerate: `python experiments/camera_calibration.py`. Frames of "
              "`../shared/data/real_frames`, solved as in `experiments/real_frames.py`; Hipparcos to V <= "
@@ -143,9 +175,26 @@ def write_table(out: Path, cams: list, env: dict) -> None:
                      f"{min(c['detections_per_frame'])}–{max(c['detections_per_frame'])} | {fr} | "
                      f"{100 * c['fraction_near_no_hipparcos_star']:.0f} % | {c['detect_mag50']:.2f}, "
                      f"{c['detect_width_mag']:.2f} | {c['centroid_rms_px']:.3f} |")
+    if sims:
+        lines += ["", "Simulated beside measured (`protocol=camera`, the presets of `conf/camera/`, "
+                  f"{sims[0]['n_frames']} frames each, every detection kept; detections per frame as "
+                  "median (5th–95th percentile)):", "",
+                  "| camera | | detections / frame | in catalog at V <= "
+                  + " / ".join(f"{d:g}" for d in DEPTHS) + " | false / near no star |", "|---|---|---|---|---|"]
+        by_name = {c["camera"]: c for c in cams}
+        for sm in sims:
+            for who, c, false in (("real", by_name.get(sm["camera"]), "fraction_near_no_hipparcos_star"),
+                                  ("simulated", sm, "fraction_false")):
+                if c is None:
+                    continue
+                d = np.asarray(c["detections_per_frame"])
+                lo, med, hi = np.percentile(d, [5, 50, 95])
+                fr = " / ".join(f"{100 * c['fraction_in_catalog'][f'{x:g}']:.0f} %" for x in DEPTHS)
+                lines.append(f"| {sm['camera']} | {who} | {med:.0f} ({lo:.0f}–{hi:.0f}) | {fr} | "
+                             f"{100 * c[false]:.0f} % |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    out.with_suffix(".json").write_text(json.dumps({"environment": env, "cameras": cams}, indent=1) + "\n",
-                                        encoding="utf-8")
+    out.with_suffix(".json").write_text(json.dumps({"environment": env, "cameras": cams, "simulated": sims},
+                                                   indent=1) + "\n", encoding="utf-8")
 
 
 def main() -> list:
@@ -157,8 +206,9 @@ def main() -> list:
         print(f"error: no real frames at {data_dir}", file=sys.stderr)
         sys.exit(2)
     cams = [measure_camera(n, s, data_dir) for n, s in cfg["cameras"].items()]
+    sims = [simulate_preset(n) for n in cfg["cameras"]]
     out = ROOT / "results" / "tables" / "camera_calibration"
-    write_table(out, cams, environment())
+    write_table(out, cams, environment(), sims)
     print(f"wrote {out.with_suffix('.md')}")
     for c in cams:
         print(c["camera"], {k: c[k] for k in ("detect_mag50", "detect_width_mag", "centroid_rms_px",

@@ -36,11 +36,11 @@ from experiments import records  # noqa: E402
 CONF_DIR = ROOT / "conf"
 EXPERIMENT = "sweep"
 MODES = ("faithful", "improved")
-PROTOCOLS = ("paper", "sensor")
+PROTOCOLS = ("paper", "sensor", "camera")
 DATABASE_OPTIONS = ("skip_ranks",)  # algorithm.options keys that go to build_database
 SENSOR_WIDTH_PX = 1024  # simulate()'s sensor frame side (its default, with 0.5 px centroid noise)
 CELL_SHAPES = ("product", "axes")
-GROUPS = ("catalog", "algorithm", "grid")
+GROUPS = ("catalog", "algorithm", "grid", "camera")
 # keys of mj.evaluate copied into every record
 METRIC_KEYS = ("star_accuracy", "star_accuracy_lo", "star_accuracy_hi", "map_success", "map_success_lo",
                "map_success_hi", "wrong_id_rate", "wrong_id_rate_lo", "wrong_id_rate_hi", "n_points",
@@ -93,6 +93,17 @@ def check_value(key: str, value):
         if not vals or not all(_is_int(v) and v >= 0 for v in vals):
             raise _bad(key, _plain(value), "an integer >= 0 or a non-empty list of them, e.g. [0,1,2]")
         return tuple(sorted(set(int(v) for v in vals)))
+    if key in ("depths", "limits"):
+        vals = list(value) if isinstance(value, list | tuple) or OmegaConf.is_list(value) else [value]
+        ok = bool(vals) and all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                                and 2.0 <= v <= 12.0 for v in vals)
+        if not ok:
+            raise _bad(key, _plain(value), "a V magnitude in [2, 12] or a non-empty list of them")
+        return tuple(sorted(set(float(v) for v in vals)))
+    if key == "sky_mag":
+        if not (isinstance(value, int | float) and not isinstance(value, bool) and 2.0 <= value <= 12.0):
+            raise _bad(key, value, "a V magnitude in [2, 12]")
+        return float(value)
     if key in ("n_maps", "batch_size"):
         if not _is_int(value) or value < 1:
             raise _bad(key, value, "an integer >= 1")
@@ -255,6 +266,19 @@ def validate(cfg: DictConfig) -> SweepSettings:
         if mode != "faithful":
             raise ConfigError(f"invalid mode={mode!r} for algorithm=svst: allowed value is faithful "
                               "(SVST-SI is a fixed baseline)")
+    extra = {}
+    if protocol == "camera":
+        if sigmas != (0,) or phis != (0,):
+            raise ConfigError("invalid sigma/phi for protocol=camera: the camera model makes its own false "
+                              "and missing stars (use grid=depth)")
+        if "depths" not in cfg or "limits" not in cfg:
+            raise ConfigError("protocol=camera needs depths and limits (grid=depth)")
+        if not OmegaConf.is_dict(cfg.get("camera")):
+            raise ConfigError("protocol=camera needs a camera (camera=generic | esa_tetra3 | "
+                              "openstartracker)")
+        extra = dict(camera=_plain(cfg["camera"]), depths=check_value("depths", cfg["depths"]),
+                     limits=check_value("limits", cfg["limits"]),
+                     sky_mag=check_value("sky_mag", cfg.get("sky_mag", 9.0)))
     return SweepSettings(
         fov_deg=fov, lambda_label=lam, cells=grid_cells(sigmas, phis, shape), mode=mode, protocol=protocol,
         n_maps=n_maps, batch_size=batch_size, seed=seed, n_max=n_max, catalog=cat_name,
@@ -262,7 +286,7 @@ def validate(cfg: DictConfig) -> SweepSettings:
         algorithm_id=alg.id, algorithm=str(alg.get("name", alg.id)), options=options,
         force=bool(cfg.get("force", False)), report=bool(cfg.get("report", True)),
         progress=bool(cfg.get("progress", True)), results_dir=_path(get("results_dir")),
-        records_dir=_path(get("records_dir")), compilation_cache=cache,
+        records_dir=_path(get("records_dir")), compilation_cache=cache, extra=extra,
     )
 
 
@@ -394,6 +418,19 @@ def run_sweep(cfg: DictConfig) -> list[dict]:
     """Evaluate every (sigma, phi) cell of ``cfg`` (skipping finished ones unless ``force``) and
     regenerate the report. Returns the records of all the run's cells, in grid order."""
     s = validate(cfg)
+    if s.protocol == "camera":
+        import mvdt_jax
+        from experiments import camera_cells, camera_report
+
+        try:
+            out = camera_cells.run_camera_sweep(s, s.extra["camera"], s.extra["depths"], s.extra["limits"],
+                                                METRIC_KEYS, library_source(mvdt_jax))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from exc
+        if s.report:
+            written = camera_report.build_camera_report(s.results_dir)
+            log.info("camera report: %d files under %s", len(written), s.results_dir)
+        return out
     names = {c: record_name(s, *c) for c in s.cells}
     done = {}
     for c, name in names.items():

@@ -1,3 +1,4 @@
+name: generic
 # A generic star tracker: 1024 x 1024 px, 12 deg square field. Equal to CameraModel()'s defaults.
 # INITIAL GUESSES (a round, middle-of-the-road camera), not fitted to any frame.
 # Fields: mvdt_jax.camera_sim.CameraModel (units in the names; magnitudes are instrumental ~ V).

@@ -1,0 +1,128 @@
+"""Tables and heat maps of the camera-protocol records: map success and wrong-ID rate over catalog depth x
+detection limit, one per (camera, algorithm, mode), and the recommended catalog depth per camera.
+
+    python experiments/camera_report.py             # from results/records/sweep (the sweep runs it too)
+
+Writes ``tables/camera_depth.md`` / ``.csv`` and ``figures/camera_depth_<camera>.png``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax still wins over the checkout
+    sys.path.append(str(ROOT))
+
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from experiments import records  # noqa: E402
+
+TARGET_SUCCESS = 0.99  # the recommended depth: the shallowest with at least this map success at the limit
+
+
+def camera_frame(results_dir) -> pd.DataFrame:
+    rows = [r for r in records.load_records(Path(results_dir) / "records" / "sweep")
+            if r.get("protocol") == "camera"]
+    if not rows:
+        return pd.DataFrame()
+    df = pd.DataFrame(rows)
+    df["label"] = df["algorithm"] + " " + df["mode"].fillna("")
+    return df
+
+
+def _grid(sub: pd.DataFrame, col: str) -> pd.DataFrame:
+    return sub.pivot_table(index="catalog_mag_limit", columns="detect_limit", values=col, aggfunc="first")
+
+
+def recommended_depth(sub: pd.DataFrame, limit: float):
+    """The shallowest catalog depth with map success >= TARGET_SUCCESS and no wrong id at ``limit``."""
+    at = sub[(sub["detect_limit"] == limit) & (sub["map_success"] >= TARGET_SUCCESS)
+             & (sub["wrong_id_rate"] == 0)]
+    return None if at.empty else float(at["catalog_mag_limit"].min())
+
+
+def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = sorted(df["label"].unique())
+    fig, axes = plt.subplots(2, len(labels), figsize=(4.2 * len(labels), 7.2), squeeze=False)
+    for j, lab in enumerate(labels):
+        sub = df[df["label"] == lab]
+        for i, (col, title, cmap, vmax) in enumerate((("map_success", "map success %", "viridis", 100.0),
+                                                      ("wrong_id_rate", "wrong-ID rate %", "magma_r", None))):
+            g = _grid(sub, col) * 100.0
+            ax = axes[i, j]
+            top = vmax or max(float(np.nanmax(g.values)), 0.1)
+            im = ax.imshow(g.values, origin="lower", cmap=cmap, vmin=0.0, vmax=top, aspect="auto")
+            ax.set_xticks(range(len(g.columns)), [f"{v:g}" for v in g.columns])
+            ax.set_yticks(range(len(g.index)), [f"{v:g}" for v in g.index])
+            for (yy, xx), v in np.ndenumerate(g.values):
+                if np.isfinite(v):
+                    ax.text(xx, yy, f"{v:.1f}" if col == "map_success" else f"{v:.2f}", ha="center",
+                            va="center", fontsize=7, color="w" if (col == "map_success") == (v < 60) else "k")
+            ax.set_xlabel("detection limit (50 %, V)")
+            ax.set_ylabel("catalog depth (V)")
+            ax.set_title(f"{lab}: {title}", fontsize=9)
+            fig.colorbar(im, ax=ax, shrink=0.8)
+    n = int(df["n_maps"].iloc[0])
+    fig.suptitle(f"camera {camera}: {n} frames per cell (camera protocol)", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def build_camera_report(results_dir="results") -> list[Path]:
+    results_dir = Path(results_dir)
+    df = camera_frame(results_dir)
+    if df.empty:
+        return []
+    (results_dir / "tables").mkdir(parents=True, exist_ok=True)
+    (results_dir / "figures").mkdir(parents=True, exist_ok=True)
+    written = []
+    lines = ["# Camera protocol: map success over catalog depth x detection limit", "",
+             "Regenerate: `python experiments/sweep.py -m protocol=camera catalog=hipparcos grid=depth "
+             "mode=faithful,improved [camera=...]` (conf/camera/, conf/grid/depth.yaml). Rows: the guide "
+             "catalog (Hipparcos) to V <= depth; columns: the camera's 50 % detection magnitude. Cells: map "
+             "success % / wrong-ID rate % (a frame is a success when every point is right: its catalog id, "
+             "or -1 for a false detection and for a real star the catalog does not hold).", ""]
+    keep = ["camera_name", "label", "catalog_mag_limit", "detect_limit", "n_maps", "map_success",
+            "map_success_lo", "map_success_hi", "wrong_id_rate", "star_accuracy", "detections_per_frame",
+            "n_guide", "n_not_in_catalog", "n_false", "n_wrong_guide", "n_wrong_not_in_catalog",
+            "n_wrong_false", "time_per_map_s", "git_commit"]
+    order = ["camera_name", "label", "catalog_mag_limit", "detect_limit"]
+    df[[c for c in keep if c in df]].sort_values(order).to_csv(results_dir / "tables" / "camera_depth.csv",
+                                                                index=False)
+    written.append(results_dir / "tables" / "camera_depth.csv")
+    for camera, cdf in df.groupby("camera_name"):
+        for lab, sub in cdf.groupby("label"):
+            ms, wr = _grid(sub, "map_success"), _grid(sub, "wrong_id_rate")
+            n = int(sub["n_maps"].iloc[0])
+            lines += [f"## {camera}: {lab} ({n} frames per cell)", "",
+                      "| depth \\ limit | " + " | ".join(f"{v:g}" for v in ms.columns) + " |",
+                      "|---" * (len(ms.columns) + 1) + "|"]
+            for d in ms.index:
+                cells = [f"{100 * ms.loc[d, v]:.1f} / {100 * wr.loc[d, v]:.2f}" if np.isfinite(ms.loc[d, v])
+                         else "–" for v in ms.columns]
+                lines.append(f"| V ≤ {d:g} | " + " | ".join(cells) + " |")
+            recs = {v: recommended_depth(sub, v) for v in ms.columns}
+            best = ", ".join(f"{v:g} → {'none' if r is None else f'V ≤ {r:g}'}" for v, r in recs.items())
+            lines += ["", f"Shallowest depth with map success ≥ 99 % and no wrong id, per limit: {best}", ""]
+        written.append(plot_camera(cdf, camera, results_dir / "figures" / f"camera_depth_{camera}.png"))
+    commits = sorted(df["git_commit"].dropna().unique())
+    lines.append(f"Records from commit(s) {', '.join(commits)}.")
+    path = results_dir / "tables" / "camera_depth.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    written.append(path)
+    return written
+
+
+if __name__ == "__main__":
+    out = build_camera_report(ROOT / "results")
+    print("\n".join(f"wrote {p}" for p in out) or "no camera-protocol records")
