@@ -180,7 +180,8 @@ def write_table(out: Path, cams: list, env: dict, sims: list | None = None) -> N
                   f"{sims[0]['n_frames']} frames each, every detection kept; detections per frame as "
                   "median (5th–95th percentile)):", "",
                   "| camera | | detections / frame | in catalog at V <= "
-                  + " / ".join(f"{d:g}" for d in DEPTHS) + " | false / near no star |", "|---|---|---|---|---|"]
+                  + " / ".join(f"{d:g}" for d in DEPTHS) + " | false / near no star |",
+                  "|---|---|---|---|---|"]
         by_name = {c["camera"]: c for c in cams}
         for sm in sims:
             for who, c, false in (("real", by_name.get(sm["camera"]), "fraction_near_no_hipparcos_star"),
