@@ -312,3 +312,41 @@ def test_report_improved_ablation_sensor_tables(tmp_path):
 
     sens = pd.read_csv(tmp_path / "tables" / "sensor.csv")
     assert len(sens) == 1 and sens.iloc[0]["map_success_pct"] == pytest.approx(99.0)
+
+
+# ------------------------------------------------------------------------------------------- camera protocol
+
+CAMERA_TINY = ["protocol=camera", "catalog=hipparcos", "grid=depth", "depths=[6.0,6.5]", "limits=[6.5]",
+               "n_maps=16", "batch_size=16", "progress=false", "mode=improved", "compilation_cache=null"]
+
+
+def test_camera_depth_grid_smoke(tmp_path):
+    """protocol=camera grid=depth end to end on a tiny grid: one record per (depth, limit) cell with the
+    kinds counted apart, a resumed run computes nothing, and the report writes its table and figure."""
+    from experiments import camera_report
+
+    recs = sweep.run_sweep(compose_cfg([*CAMERA_TINY, f"results_dir={tmp_path}"]))
+    assert [(r["catalog_mag_limit"], r["detect_limit"]) for r in recs] == [(6.0, 6.5), (6.5, 6.5)]
+    for r in recs:
+        assert r["protocol"] == "camera" and r["camera_name"] == "generic" and r["n_maps"] == 16
+        assert r["n_guide"] + r["n_not_in_catalog"] + r["n_false"] + r["n_blend"] == r["n_points"]
+        assert 0.0 <= r["map_success"] <= 1.0 and r["wrong_id_rate"] <= 0.05
+    # the same frames at every depth: a deeper catalog holds more of the same detections
+    assert recs[1]["n_guide"] >= recs[0]["n_guide"] and recs[0]["n_points"] == recs[1]["n_points"]
+    files = sorted((tmp_path / "records" / "sweep").glob("*camera*.json"))
+    stamp = {p: p.stat().st_mtime_ns for p in files}
+    sweep.run_sweep(compose_cfg([*CAMERA_TINY, f"results_dir={tmp_path}", "report=false"]))
+    assert {p: p.stat().st_mtime_ns for p in files} == stamp
+    table = (tmp_path / "tables" / "camera_depth.md").read_text()
+    assert "| V ≤ 6 |" in table and "| V ≤ 6.5 |" in table
+    assert (tmp_path / "figures" / "camera_depth_generic.png").stat().st_size > 0
+    assert camera_report.recommended_depth(camera_report.camera_frame(tmp_path), 6.5) in (None, 6.0, 6.5)
+
+
+@pytest.mark.parametrize("bad", [["catalog=contest2019"], ["sigma=[1]"], ["camera.centroid_noise_px=-1"],
+                                 ["depths=[40]"], ["camera.width_px=0"]])
+def test_camera_bad_configs_one_line(tmp_path, bad):
+    proc = run_sweep_cli([*CAMERA_TINY, *bad], tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in proc.stderr
