@@ -159,7 +159,48 @@ def simulate_preset(name: str, n_frames: int = 500, seed: int = 0) -> dict:
     }
 
 
-def write_table(out: Path, cams: list, env: dict, sims: list | None = None) -> None:
+def solve_rate_simulated(name: str, n_frames: int = 200, seed: int = 1) -> dict:
+    """Frames of the preset (its brightest ``max_detections`` kept, as the CLI keeps them) solved exactly as
+    the real ones (:func:`mvdt_jax.solve.solve_frames`, automatic depth), the optical centre at the
+    simulator's (W/2, H/2): the fraction identified and the wrong labels, beside the real frames'."""
+    from mvdt_jax.camera_sim import load_camera_preset
+    from mvdt_jax.database_cache import load_or_build_database
+    from mvdt_jax.metrics import wilson_interval
+
+    cam = load_camera_preset(name)
+    sky = mj.load_catalog("hipparcos", mag_limit=SKY_MAG)
+    centre = (cam.width_px / 2, cam.height_px / 2)
+    camera = Camera(float(cam.fov_deg), cam.width_px, cam.height_px, centre_px=centre)
+    depth = None
+    guide = mj.load_catalog("hipparcos", mag_limit=max(DEPTHS))
+    db = load_or_build_database(guide, float(cam.fov_deg), cache_dir=None)
+    maps = mj.simulate(db, seed, n_maps=n_frames, protocol="camera", camera=cam, sky=sky)
+    valid, xy = np.asarray(maps.valid), np.asarray(maps.xy, np.float64)
+    frames = [Frame(np.arange(int(v.sum())).astype(str), p[v]) for p, v in zip(xy, valid, strict=True)]
+    sols = solve_frames(frames, camera, catalog="hipparcos", mag_limit=depth)
+    depth = sols[0].summary["mag_limit"]
+    cat = mj.load_catalog("hipparcos", mag_limit=depth)
+    truth, kind = np.asarray(maps.truth), np.asarray(maps.info["kind"])
+    ok = wrong = wrong_blend = labelled = 0
+    for sol, t, v, k in zip(sols, truth, valid, kind, strict=True):
+        tt = t[v]
+        # truth against the guide catalog at the solution's depth: stars beyond it are truth -1
+        in_depth = (tt >= 0) & (cat.index_of(np.maximum(tt, 0)) >= 0)
+        tt = np.where(in_depth, tt, -1)
+        ok += bool(sol.summary["identified"])
+        lab = sol.labels >= 0
+        labelled += int(lab.sum())
+        bad = lab & (sol.labels != tt)
+        wrong += int(bad.sum())
+        wrong_blend += int(np.sum(bad & (k[v] == 4)))  # a blend labelled with another of its stars
+    lo, hi = wilson_interval(ok, n_frames)
+    return {"camera": name, "n_frames": n_frames, "mag_limit": depth, "identified": ok,
+            "identified_rate": ok / n_frames, "identified_lo": float(lo), "identified_hi": float(hi),
+            "labelled": labelled, "wrong_labels": wrong, "wrong_labels_on_blends": wrong_blend}
+
+
+def write_table(out: Path, cams: list, env: dict, sims: list | None = None,
+                rates: list | None = None) -> None:
     lines = ["# Camera calibration: what the development frames show", "",
              "Regenerate: `python experiments/camera_calibration.py`. Frames of "
              "`../shared/data/real_frames`, solved as in `experiments/real_frames.py`; Hipparcos to V <= "
@@ -193,8 +234,27 @@ def write_table(out: Path, cams: list, env: dict, sims: list | None = None) -> N
                 fr = " / ".join(f"{100 * c['fraction_in_catalog'][f'{x:g}']:.0f} %" for x in DEPTHS)
                 lines.append(f"| {sm['camera']} | {who} | {med:.0f} ({lo:.0f}–{hi:.0f}) | {fr} | "
                              f"{100 * c[false]:.0f} % |")
+    if rates:
+        from mvdt_jax.metrics import wilson_interval
+
+        lines += ["", "Solve rate, real beside simulated (the simulated frames solved exactly as the real "
+                  "ones: `mvdt_jax.solve.solve_frames`, automatic depth; 95 % Wilson intervals):", "",
+                  "| camera | real frames identified | simulated frames identified | simulated labels "
+                  "wrong |",
+                  "|---|---|---|---|"]
+        by_name = {c["camera"]: c for c in cams}
+        for r in rates:
+            c = by_name[r["camera"]]
+            lo, hi = wilson_interval(c["n_solved"], c["n_frames"])
+            lines.append(f"| {r['camera']} | {c['n_solved']} of {c['n_frames']} [{100 * lo:.0f}, "
+                         f"{100 * hi:.0f}] % | "
+                         f"{r['identified']} of {r['n_frames']} [{100 * r['identified_lo']:.0f}, "
+                         f"{100 * r['identified_hi']:.0f}] % (V ≤ {r['mag_limit']:g}) | "
+                         f"{r['wrong_labels']} of {r['labelled']} ({r['wrong_labels_on_blends']} on merged "
+                         "blends) |")
     out.with_suffix(".md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    out.with_suffix(".json").write_text(json.dumps({"environment": env, "cameras": cams, "simulated": sims},
+    out.with_suffix(".json").write_text(json.dumps({"environment": env, "cameras": cams, "simulated": sims,
+                                                    "solve_rates": rates},
                                                    indent=1) + "\n", encoding="utf-8")
 
 
@@ -208,8 +268,9 @@ def main() -> list:
         sys.exit(2)
     cams = [measure_camera(n, s, data_dir) for n, s in cfg["cameras"].items()]
     sims = [simulate_preset(n) for n in cfg["cameras"]]
+    rates = [solve_rate_simulated(n) for n in cfg["cameras"]]
     out = ROOT / "results" / "tables" / "camera_calibration"
-    write_table(out, cams, environment(), sims)
+    write_table(out, cams, environment(), sims, rates)
     print(f"wrote {out.with_suffix('.md')}")
     for c in cams:
         print(c["camera"], {k: c[k] for k in ("detect_mag50", "detect_width_mag", "centroid_rms_px",

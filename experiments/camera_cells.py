@@ -46,9 +46,11 @@ def record_name(s, camera: dict, depth: float, limit: float) -> str:
 
 
 def _counts(labels, truth, valid, kind) -> dict:
-    """Points by kind, and the wrong labels each kind got."""
+    """Points by kind, the wrong labels each kind got, the guide stars left unlabelled, and the frames
+    with no label at all (reported not identified): why a frame is not a map success."""
     lab = labels >= 0
-    out = {}
+    out = {"n_frames_unidentified": int(np.sum(~np.any(lab & valid, axis=1))),
+           "n_unlabelled_guide": int(np.sum(valid & (kind == KIND_GUIDE) & ~lab))}
     for name, k in (("guide", KIND_GUIDE), ("not_in_catalog", KIND_NOT_IN_CATALOG), ("false", KIND_FALSE),
                     ("blend", KIND_BLEND)):
         sel = valid & (kind == k)

@@ -64,8 +64,9 @@ def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
             ax.set_yticks(range(len(g.index)), [f"{v:g}" for v in g.index])
             for (yy, xx), v in np.ndenumerate(g.values):
                 if np.isfinite(v):
+                    dark = v < 60 if col == "map_success" else v > 0.6 * top  # where the colour map is dark
                     ax.text(xx, yy, f"{v:.1f}" if col == "map_success" else f"{v:.2f}", ha="center",
-                            va="center", fontsize=7, color="w" if (col == "map_success") == (v < 60) else "k")
+                            va="center", fontsize=7, color="w" if dark else "k")
             ax.set_xlabel("detection limit (50 %, V)")
             ax.set_ylabel("catalog depth (V)")
             ax.set_title(f"{lab}: {title}", fontsize=9)
@@ -76,6 +77,22 @@ def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def _why(sub: pd.DataFrame) -> list[str]:
+    """Why frames fail, per limit at the depth with the best map success: frames not identified, guide
+    stars left unlabelled in identified ones, wrong labels by kind."""
+    out = ["Why frames fail, at each limit's best depth (per 1000 frames: not identified / guide stars "
+           "unlabelled / wrong labels on guide stars, on stars the catalog lacks, on false detections, "
+           "on merged blends):", ""]
+    for limit, g in sub.groupby("detect_limit"):
+        r = g.loc[g["map_success"].idxmax()]
+        k = 1000.0 / float(r["n_maps"])
+        out.append(f"- limit {limit:g}, V ≤ {r['catalog_mag_limit']:g} ({100 * r['map_success']:.1f} %): "
+                   f"{k * r['n_frames_unidentified']:.0f} / {k * r['n_unlabelled_guide']:.0f} / "
+                   f"{k * r['n_wrong_guide']:.0f}, {k * r['n_wrong_not_in_catalog']:.0f}, "
+                   f"{k * r['n_wrong_false']:.0f}, {k * r['n_wrong_blend']:.0f}")
+    return out + [""]
 
 
 def build_camera_report(results_dir="results") -> list[Path]:
@@ -114,6 +131,8 @@ def build_camera_report(results_dir="results") -> list[Path]:
             recs = {v: recommended_depth(sub, v) for v in ms.columns}
             best = ", ".join(f"{v:g} → {'none' if r is None else f'V ≤ {r:g}'}" for v, r in recs.items())
             lines += ["", f"Shallowest depth with map success ≥ 99 % and no wrong id, per limit: {best}", ""]
+            if "n_frames_unidentified" in sub:
+                lines += _why(sub)
         written.append(plot_camera(cdf, camera, results_dir / "figures" / f"camera_depth_{camera}.png"))
     commits = sorted(df["git_commit"].dropna().unique())
     lines.append(f"Records from commit(s) {', '.join(commits)}.")
