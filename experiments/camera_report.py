@@ -23,13 +23,26 @@ from experiments import records  # noqa: E402
 TARGET_SUCCESS = 0.99  # the recommended depth: the shallowest with at least this map success at the limit
 
 
+def _preset_fovs() -> dict:
+    import yaml
+
+    return {p.stem: float((yaml.safe_load(p.read_text()) or {}).get("fov_deg", 0.0))
+            for p in (ROOT / "conf" / "camera").glob("*.yaml")}
+
+
 def camera_frame(results_dir) -> pd.DataFrame:
     rows = [r for r in records.load_records(Path(results_dir) / "records" / "sweep")
             if r.get("protocol") == "camera"]
+    preset_fov = _preset_fovs()
     if not rows:
         return pd.DataFrame()
     df = pd.DataFrame(rows)
     df["label"] = df["algorithm"] + " " + df["mode"].fillna("")
+    # a preset run with its FOV or distortion changed is a camera of its own
+    k1 = df["camera"].map(lambda c: float(c.get("k1", 0.0)))
+    df["camera_key"] = [n + ("" if f == preset_fov.get(n, f) else f"_fov{f:g}")
+                        + ("" if k == 0 else f"_k1{k:g}")
+                        for n, f, k in zip(df["camera_name"], df["fov_deg"], k1, strict=True)]
     return df
 
 
@@ -109,15 +122,16 @@ def build_camera_report(results_dir="results") -> list[Path]:
              "catalog (Hipparcos) to V <= depth; columns: the camera's 50 % detection magnitude. Cells: map "
              "success % / wrong-ID rate % (a frame is a success when every point is right: its catalog id, "
              "or -1 for a false detection and for a real star the catalog does not hold).", ""]
-    keep = ["camera_name", "label", "catalog_mag_limit", "detect_limit", "n_maps", "map_success",
-            "map_success_lo", "map_success_hi", "wrong_id_rate", "star_accuracy", "detections_per_frame",
+    keep = ["camera_key", "camera_name", "label", "catalog_mag_limit", "detect_limit", "n_maps",
+            "map_success", "map_success_lo", "map_success_hi", "wrong_id_rate", "star_accuracy",
+            "detections_per_frame",
             "n_guide", "n_not_in_catalog", "n_false", "n_wrong_guide", "n_wrong_not_in_catalog",
             "n_wrong_false", "time_per_map_s", "git_commit"]
-    order = ["camera_name", "label", "catalog_mag_limit", "detect_limit"]
+    order = ["camera_key", "label", "catalog_mag_limit", "detect_limit"]
     df[[c for c in keep if c in df]].sort_values(order).to_csv(results_dir / "tables" / "camera_depth.csv",
                                                                 index=False)
     written.append(results_dir / "tables" / "camera_depth.csv")
-    for camera, cdf in df.groupby("camera_name"):
+    for camera, cdf in df.groupby("camera_key"):
         for lab, sub in cdf.groupby("label"):
             ms, wr = _grid(sub, "map_success"), _grid(sub, "wrong_id_rate")
             n = int(sub["n_maps"].iloc[0])
