@@ -81,6 +81,8 @@ def load_frame(results_dir) -> pd.DataFrame:
     # tables (tables/compare_*), the baselines and peers it measured join these ones
     recs = [r for r in recs
             if not (r.get("experiment") == "compare" and str(r.get("algorithm", "")).startswith("MVDT"))]
+    # camera-protocol cells are (depth, limit) cells with their own report (experiments/camera_report.py)
+    recs = [r for r in recs if r.get("protocol") != "camera"]
     df = pd.DataFrame.from_records(recs) if recs else pd.DataFrame()
     df = df.reindex(columns=list(dict.fromkeys(COLUMNS + list(df.columns))))
     if df.empty:
