@@ -319,9 +319,11 @@ def _identify(args) -> int:
     lam = _parse_lam(args.lam)
     paths = _expand(args.inputs)
     many = len(paths) > 1
-    for option, what in ((args.out, "the table"), (args.plot, "the figure"), (args.wcs, "the WCS"),
-                         (args.save_centroids, "the centroids")):
-        _check_writable(option, many and option is not args.out, what)
+    # --out is one file whatever the number of inputs; the per-frame outputs name a folder for several
+    outputs = ((args.out, False, "the table"), (args.plot, True, "the figure"), (args.wcs, True, "the WCS"),
+               (args.save_centroids, True, "the centroids"))
+    for option, per_frame, what in outputs:
+        _check_writable(option, many and per_frame, what)
     if args.save_centroids and not all(is_image(p) for p in paths):
         raise CliError("--save-centroids needs image inputs (a centroid list is already one)")
     failed = 0

@@ -21,11 +21,12 @@ import functools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 
+from .geometry import unit_to_radec
 from .identify import MIRROR_FLIP, PARITIES
 
 MIN_ATTITUDE_MATCHES = 3  # identified stars needed to fit (and so to check) an attitude
@@ -252,7 +253,6 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
     import mvdt_jax as mj
 
     from .attitude import fit_attitude, pixels_to_rays
-    from .geometry import unit_to_radec
 
     if mode not in ("improved", "faithful"):
         raise SolveError(f"mode must be improved or faithful, got {mode!r}")
@@ -317,7 +317,7 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
         one = jax.tree_util.tree_map(lambda a, i=i: a[i], res)
         out.append(_frame_solution(f, labels[i, :n], att, rays_b[i, :n], one, bool(mirrored[i]),
                                    int(n_labelled[i]), camera, cat, catalog, depth, depth_rule, mode, lam,
-                                   elapsed / b, unit_to_radec))
+                                   elapsed / b))
     return out
 
 
@@ -350,7 +350,7 @@ def coincidence_probability(n_points: int, n_matched: int, n_catalog: int, radiu
 
 
 def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, n_labelled: int, camera: Camera, cat,
-                    catalog, depth, depth_rule, mode, lam, time_s, unit_to_radec) -> FrameSolution:
+                    catalog, depth, depth_rule, mode, lam, time_s) -> FrameSolution:
     """Summary and outputs of one frame after the batched identification and fit."""
     n = len(f.xy_px)
     notes = []
@@ -558,8 +558,3 @@ def solve_centroids(point_ids, xy_px, *, fov_deg: float, catalog: str = "contest
     if notes:
         sol.summary["notes"] = notes + sol.summary["notes"]
     return sol
-
-
-def camera_replace(camera: Camera, **changes) -> Camera:
-    """A copy of ``camera`` with fields changed (validated)."""
-    return replace(camera, **changes).validate()
