@@ -45,7 +45,40 @@ def record_name(s, camera: dict, depth: float, limit: float) -> str:
             f"-{digest}")
 
 
-def _counts(labels, truth, valid, kind) -> dict:
+def camera_model(cfg_camera):
+    """The validated :class:`~mvdt_jax.camera_sim.CameraModel` of a camera config; ``ValueError``
+    (one line) when it is impossible."""
+    from mvdt_jax.camera_sim import CameraModel
+
+    try:
+        base = CameraModel.from_dict(dict(cfg_camera))
+        base.validate()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"invalid camera: {exc}") from None
+    return base
+
+
+def camera_frames(db, base, limit: float, seed: int, n_maps: int, sky):
+    """The frames of a limit's cells and the key for the identifier's reference draws: ``n_maps`` frames
+    of camera ``base`` with its 50 % detection magnitude at ``limit``, labelled with ``db``'s guide ids.
+    The frames depend on the limit only, so every depth (and every app) sees the same frames; frame ``b``
+    is the same for any ``n_maps > b``."""
+    import jax
+
+    import mvdt_jax as mj
+
+    cam = dataclasses.replace(base, detect_mag50=limit)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), round(100 * limit))
+    key_maps, key_refs = jax.random.split(key)
+    try:
+        maps = mj.simulate(db, key_maps, n_maps=n_maps, protocol="camera", camera=cam, sky=sky,
+                           n_max=base.max_detections)
+    except ValueError as exc:
+        raise ValueError(f"simulate refused limit={limit:g}: {exc}") from None
+    return maps, key_refs
+
+
+def camera_counts(labels, truth, valid, kind) -> dict:
     """Points by kind, the wrong labels each kind got, the guide stars left unlabelled, and the frames
     with no label at all (reported not identified): why a frame is not a map success."""
     lab = labels >= 0
@@ -66,17 +99,12 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
     import jax
 
     import mvdt_jax as mj
-    from mvdt_jax.camera_sim import CameraModel
     from mvdt_jax.database_cache import load_or_build_database
 
     if s.catalog != "hipparcos":
         raise ValueError(f"protocol=camera needs catalog=hipparcos (a guide catalog of each depth), got "
                          f"{s.catalog}")
-    try:
-        base = CameraModel.from_dict(dict(cfg_camera))
-        base.validate()
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"invalid camera: {exc}") from None
+    base = camera_model(cfg_camera)
     camera = dataclasses.asdict(base)
     cells = camera_cells(depths, limits)
     names = {c: record_name(s, camera, *c) for c in cells}
@@ -114,15 +142,7 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
             db_s = time.perf_counter() - t0
             warm = {}
             for limit in [v for d, v in todo if d == depth]:
-                cam = dataclasses.replace(base, detect_mag50=limit)
-                # the frames depend on the limit only: every depth sees the same frames
-                key = jax.random.fold_in(jax.random.PRNGKey(s.seed), round(100 * limit))
-                key_maps, key_refs = jax.random.split(key)
-                try:
-                    maps = mj.simulate(db, key_maps, n_maps=s.n_maps, protocol="camera", camera=cam, sky=sky,
-                                       n_max=base.max_detections)
-                except ValueError as exc:
-                    raise ValueError(f"simulate refused depth={depth:g} limit={limit:g}: {exc}") from None
+                maps, key_refs = camera_frames(db, base, limit, s.seed, s.n_maps, sky)
                 bs = min(s.batch_size, s.n_maps)
                 n_batches = -(-s.n_maps // bs)
                 pad = n_batches * bs - s.n_maps
@@ -152,7 +172,7 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
                            camera=camera, camera_name=base.name, catalog_mag_limit=depth, detect_limit=limit,
                            sky_mag=float(s.extra["sky_mag"]), scale_given=False,
                            **{k: m[k] for k in metric_keys},
-                           **_counts(labels, truth, valid_m, np.asarray(maps.info["kind"])),
+                           **camera_counts(labels, truth, valid_m, np.asarray(maps.info["kind"])),
                            detections_per_frame=float(valid_m.sum(1).mean()),
                            time_per_map_s=steady / bs, compile_s=max(warm["first_s"] - steady, 0.0),
                            db_build_s=db_s, db_capacity=int(db.capacity), db_bytes=db.nbytes("matching"),

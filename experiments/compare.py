@@ -27,7 +27,6 @@ Outputs (:func:`write_outputs`; also run by ``experiments/report.py``):
 from __future__ import annotations
 
 import logging
-import math
 import statistics
 import sys
 import time
@@ -41,12 +40,13 @@ if str(ROOT) not in sys.path:
 import hydra  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-from experiments import records  # noqa: E402
+from experiments import compare_tables, records  # noqa: E402
+from experiments.compare_tables import write_outputs  # noqa: E402,F401  (the app's outputs)
 
 CONF_DIR = ROOT / "conf"
 EXPERIMENT = "compare"
 SENSOR_WIDTH_PX = 1024
-PROTOCOLS = ("paper", "sensor")
+PROTOCOLS = ("paper", "sensor", "camera")
 METRIC_KEYS = (
     "star_accuracy",
     "star_accuracy_lo",
@@ -134,6 +134,10 @@ class Settings:
     progress: bool
     results_dir: Path
     records_dir: Path
+    camera: dict | None = None  # protocol=camera: the camera config (conf/camera/)
+    depths: tuple[float, ...] = ()  # protocol=camera: guide catalog depths (Hipparcos V)
+    limits: tuple[float, ...] = ()  # protocol=camera: 50 % detection limits (V)
+    sky_mag: float = 9.0  # protocol=camera: the sky the camera sees, Hipparcos to this V
 
     def maps_for(self, algo_id: str) -> int:
         return min(self.n_maps, int(self.n_maps_for.get(algo_id, self.n_maps)))
@@ -184,7 +188,11 @@ def validate(cfg: DictConfig) -> Settings:
         if k not in ALGORITHMS:
             raise CompareError(f"invalid n_maps_for key {k!r}: allowed keys are {', '.join(ALGORITHMS)}")
         _int(v, f"n_maps_for.{k}", 1)
+    camera = {}
+    if "camera" in prots:
+        camera = _camera_settings(cfg)
     return Settings(
+        **camera,
         algorithms=tuple(dict.fromkeys(algs)),
         protocols=tuple(dict.fromkeys(prots)),
         fovs=tuple(float(f) for f in dict.fromkeys(fovs)),
@@ -202,6 +210,43 @@ def validate(cfg: DictConfig) -> Settings:
         results_dir=_path(cfg.results_dir),
         records_dir=_path(cfg.records_dir),
     )
+
+
+def _mags(v, key) -> tuple[float, ...]:
+    v = _plain(v)
+    v = [v] if isinstance(v, int | float) else v
+    if not isinstance(v, list | tuple) or not v:
+        raise CompareError(f"invalid {key}={v!r}: allowed values are a list of magnitudes in [-2, 12]")
+    for x in v:
+        if isinstance(x, bool) or not isinstance(x, int | float) or not -2 <= x <= 12:
+            raise CompareError(f"invalid {key} entry {x!r}: allowed values are magnitudes in [-2, 12]")
+    return tuple(float(x) for x in dict.fromkeys(v))
+
+
+def _camera_settings(cfg) -> dict:
+    """The camera protocol's settings; a camera that cannot exist is one :class:`CompareError` line."""
+    from experiments import camera_cells
+
+    if not OmegaConf.is_dict(cfg.get("camera")):
+        raise CompareError("invalid camera: protocols=[camera] needs camera=generic | esa_tetra3 | "
+                           "openstartracker (conf/camera/)")
+    try:
+        camera_cells.camera_model(_plain(cfg.camera))
+    except ValueError as exc:
+        raise CompareError(str(exc)) from None
+    sky = _mags(cfg.get("sky_mag", 9.0), "sky_mag")
+    return dict(camera=dict(_plain(cfg.camera)), depths=_mags(cfg.depths, "depths"),
+                limits=_mags(cfg.limits, "limits"), sky_mag=sky[0])
+
+
+def camera_record_name(algo: Algo, camera: dict, depth, limit, n_maps, seed, sky_mag, order=None) -> str:
+    fields = dict(experiment=EXPERIMENT, algorithm=algo.name, mode=algo.mode, protocol="camera",
+                  catalog="hipparcos", camera=camera, depth=depth, limit=limit, n_maps=n_maps, seed=seed,
+                  sky_mag=sky_mag, order=order)
+    digest = records.cell_id(**fields).rsplit("-", 1)[1]
+    readable = (f"{algo.id}{'_' + order if order else ''}_camera-{camera.get('name', 'custom')}_hipparcosV"
+                f"{depth:g}_limit{limit:g}_fov{camera['fov_deg']:g}_n{n_maps}_seed{seed}")
+    return f"{readable}-{digest}"
 
 
 def record_name(algo: Algo, protocol, catalog, fov, sigma, phi, n_maps, seed, order=None) -> str:
@@ -233,11 +278,13 @@ def record_name(algo: Algo, protocol, catalog, fov, sigma, phi, n_maps, seed, or
 class Runner:
     """One algorithm on one (protocol, FOV): its database, storage and the identify call."""
 
-    def __init__(self, algo: Algo, cat, mdb, protocol: str, fov: float, batch_size: int, seed: int):
+    def __init__(self, algo: Algo, cat, mdb, protocol: str, fov: float, batch_size: int, seed: int,
+                 camera=None):
         import importlib
 
         self.algo, self.protocol, self.fov, self.bs, self.seed = algo, protocol, fov, batch_size, seed
         self.mdb = mdb
+        self.camera = camera  # protocol="camera": the CameraModel the frames came from
         t0 = time.perf_counter()
         if algo.kind == "mvdt":
             self.db = mdb
@@ -253,7 +300,12 @@ class Runner:
 
         if self.protocol == "paper":
             return {"scale": np.asarray(info["scale"])[sl]}
-        return {"f_px": np.asarray(info["f_px"])[sl], "width_px": SENSOR_WIDTH_PX}
+        return {"f_px": np.asarray(info["f_px"])[sl], **self.frame_size()}
+
+    def frame_size(self) -> dict:
+        if self.camera is None:
+            return {"width_px": SENSOR_WIDTH_PX}
+        return {"width_px": self.camera.width_px, "height_px": self.camera.height_px}
 
     def __call__(self, xy, valid, truth, info, parity, order=None):
         """Labels ``[B, N]`` for the maps; returns (labels, seconds)."""
@@ -269,6 +321,10 @@ class Runner:
             extra = {}
             if self.protocol == "sensor" and self.algo.mode == "improved":
                 extra["optical_centre"] = (SENSOR_WIDTH_PX / 2.0, SENSOR_WIDTH_PX / 2.0)
+            elif self.protocol == "camera":  # what the sweep's camera cells give (camera_cells.py)
+                extra["optical_centre"] = (self.camera.width_px / 2.0, self.camera.height_px / 2.0)
+                if self.algo.mode == "improved":
+                    extra["focal"] = self.camera.f_px
             bs = min(self.bs, b) if b > 1 else 1
             out = []
             key = jax.random.PRNGKey(self.seed)
@@ -306,10 +362,12 @@ class Runner:
                 self.db,
                 np.asarray(xy),
                 np.asarray(valid),
-                width_px=SENSOR_WIDTH_PX,
+                **self.frame_size(),
                 parity=parity,
                 order=order,
                 truth=np.asarray(truth),
+                # camera frames carry measured fluxes: brightness comes from them, not the catalog
+                flux=np.asarray(info["flux"]) if self.camera is not None else None,
                 seed=self.seed,
             )
             self.last_peer = res
@@ -321,10 +379,7 @@ class Runner:
 # the run
 
 
-def _finished(rec) -> bool:
-    return (
-        isinstance(rec, dict) and rec.get("experiment") == EXPERIMENT and rec.get("star_accuracy") is not None
-    )
+_finished = compare_tables.finished
 
 
 def run_compare(cfg: DictConfig) -> list[dict]:
@@ -339,8 +394,13 @@ def run_compare(cfg: DictConfig) -> list[dict]:
     except ValueError as exc:
         raise CompareError(f"invalid {exc}") from exc
     out = []
+    if "camera" in s.protocols:  # the camera's own FOV and (depth, limit) cells
+        out += _run_camera_block(s)
+        jax.clear_caches()
     for fov in s.fovs:
         for protocol in s.protocols:
+            if protocol == "camera":
+                continue
             out += _run_block(s, fov, protocol)
             # every compiled kernel holds a few memory mappings; the whole grid's kernels in one process
             # passed Linux's 65,530 per process (vm.max_map_count) and XLA crashed with "LLVM compilation
@@ -364,7 +424,7 @@ def _jobs(s: Settings, protocol):
         if algo.kind != "peer":
             jobs.append((algo, None))
             continue
-        if protocol != "sensor":
+        if protocol == "paper":  # the peers need pixel frames with a known FOV
             continue
         if not peer_available(algo.peer):
             log.warning("%s is not installed here: skipped (see docs/BASELINES.md)", algo.name)
@@ -382,6 +442,90 @@ def _library(mj, library_source) -> dict:
     if not _LIBRARY:
         _LIBRARY.update(library_source(mj))
     return dict(_LIBRARY)
+
+
+def _run_camera_block(s: Settings) -> list[dict]:
+    """Every (algorithm, depth, limit) cell of the camera protocol: the sweep's camera frames
+    (:func:`experiments.camera_cells.camera_frames`, the same frames for every depth and algorithm), the
+    guide catalog Hipparcos to V <= depth for every algorithm's database. One record per cell."""
+    import dataclasses
+
+    import jax
+    import numpy as np
+
+    import mvdt_jax as mj
+    from experiments import camera_cells
+    from experiments.sweep import library_source
+    from mvdt_jax.database_cache import load_or_build_database
+
+    base = camera_cells.camera_model(s.camera)
+    camera = dataclasses.asdict(base)
+    fov = float(base.fov_deg)
+    jobs = _jobs(s, "camera")
+    names, done = {}, {}
+    for algo, order in jobs:
+        for depth, limit in camera_cells.camera_cells(s.depths, s.limits):
+            k = (algo.id, order, depth, limit)
+            names[k] = camera_record_name(algo, camera, depth, limit, s.maps_for(algo.id), s.seed, s.sky_mag,
+                                          order)
+            rec = None if s.force else records.read_record(s.records_dir / f"{names[k]}.json")
+            if _finished(rec):
+                done[k] = rec
+    todo = [k for k in names if k not in done]
+    log.info("camera %s: %d cells, %d done, %d to run", base.name, len(names), len(done), len(todo))
+    if not todo:
+        return list(done.values())
+    env = {**records.environment(), **_library(mj, library_source)}
+    sky = mj.load_catalog("hipparcos", mag_limit=s.sky_mag)
+    for depth in sorted({k[2] for k in todo}):
+        cat = mj.load_catalog("hipparcos", mag_limit=depth)
+        mdb = load_or_build_database(cat, fov)
+        runners = {}
+        for limit in sorted({k[3] for k in todo if k[2] == depth}):
+            need = [(a, o) for a, o in jobs if (a.id, o, depth, limit) in todo]
+            maps, _ = camera_cells.camera_frames(mdb, base, limit, s.seed, s.n_maps, sky)
+            xy, valid, truth = np.asarray(maps.xy), np.asarray(maps.valid), np.asarray(maps.truth)
+            info = {k: np.asarray(v) for k, v in maps.info.items() if np.ndim(v) >= 1}
+            for algo, order in need:
+                first = algo.id not in runners
+                if first:
+                    runners[algo.id] = Runner(algo, cat, mdb, "camera", fov, s.batch_size, s.seed,
+                                              camera=base)
+                run, n = runners[algo.id], s.maps_for(algo.id)
+                sub = (xy[:n], valid[:n], truth[:n], {k: v[:n] for k, v in info.items()}, maps.parity)
+                if first and algo.kind != "peer":  # compile before the clock (a few frames)
+                    w = min(n, s.batch_size) if algo.kind == "mvdt" else min(n, 20)
+                    run(xy[:w], valid[:w], truth[:w], {k: v[:w] for k, v in info.items()}, maps.parity, order)
+                labels, dt = run(*sub, order=order)
+                m = mj.evaluate(labels, sub[2], sub[1])
+                extra = camera_cells.camera_counts(labels, sub[2], sub[1], sub[3]["kind"])
+                if algo.kind == "peer":
+                    pr = run.last_peer
+                    extra["peer_status_counts"] = {
+                        str(k): int(v) for k, v in zip(*np.unique(pr.status.astype(str), return_counts=True),
+                                                       strict=True)}
+                    extra["peer_solve_ms_mean"] = float(np.mean(pr.solve_ms))
+                rec = dict(experiment=EXPERIMENT, algorithm=algo.name, mode=algo.mode, protocol="camera",
+                           catalog="hipparcos", fov_deg=fov, sigma=0, phi=0, n_maps=n, seed=s.seed,
+                           camera=camera, camera_name=base.name, catalog_mag_limit=depth, detect_limit=limit,
+                           sky_mag=s.sky_mag, scale_given=algo.kind == "baseline",
+                           **{k: m[k] for k in METRIC_KEYS}, **extra,
+                           detections_per_frame=float(sub[1].sum(1).mean()), time_per_map_s=dt / n,
+                           db_bytes=run.db_bytes, db_build_s=run.build_s,
+                           n_identified=int((labels >= 0).any(axis=1).sum()), wall_s=dt,
+                           options={"order": order} if order else {}, peer_order=order,
+                           batch_size=s.batch_size, **env)
+                rec["lambda"] = "N" if algo.kind == "mvdt" else None
+                rec["timestamp"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+                key = (algo.id, order, depth, limit)
+                records.write_record(s.records_dir, names[key], rec)
+                done[key] = rec
+                log.info("  %-16s %-9s camera %s V<=%g limit %g n=%d: success %.1f %%, wrong %.3f %%, "
+                         "%.3g ms/map",
+                         algo.name, order or algo.mode or "", base.name, depth, limit, n,
+                         100 * m["map_success"], 100 * m["wrong_id_rate"], 1e3 * dt / n)
+        jax.clear_caches()  # each depth's kernels hold memory mappings (see run_compare)
+    return list(done.values())
 
 
 def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
@@ -508,247 +652,6 @@ def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
                 1e3 * t_map,
             )
     return list(done.values())
-
-
-# ----------------------------------------------------------------------------------------------
-# outputs (from records only)
-
-
-def row_label(r) -> str:
-    name = r["algorithm"]
-    if name == "MVDT-SI":
-        name += f" {r['mode']} λ=N"
-    if isinstance(r.get("peer_order"), str):
-        name += " (random order)" if r["peer_order"] == "random" else " (brightest first)"
-    if r.get("scale_given") is True:
-        name += " †"
-    return name
-
-
-ROW_ORDER = ("MVDT-SI faithful", "MVDT-SI improved", "GMV", "Pyramid", "STOD", "SISS", "tetra3rs", "cedar")
-
-
-def _order(label: str) -> tuple:
-    for i, p in enumerate(ROW_ORDER):
-        if label.startswith(p):
-            return (i, label)
-    return (len(ROW_ORDER), label)
-
-
-def load_compare(results_dir):
-    import pandas as pd
-
-    recs = [r for r in records.load_records(Path(results_dir) / "records" / EXPERIMENT) if _finished(r)]
-    if not recs:
-        return pd.DataFrame()
-    df = pd.DataFrame.from_records(recs)
-    df["label"] = [row_label(r) for r in recs]
-    df = df.sort_values(["n_maps", "timestamp"]).drop_duplicates(
-        subset=["label", "protocol", "catalog", "fov_deg", "sigma", "phi"], keep="last"
-    )
-    return df.reset_index(drop=True)
-
-
-def _pct(x, d=2):
-    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.{d}f}"
-
-
-def _interval(r, key, d=2):
-    return f"{_pct(r[key], d)} [{_pct(r[key + '_lo'], d)}, {_pct(r[key + '_hi'], d)}]"
-
-
-def _t(x):
-    import pandas as pd
-
-    return "—" if x is None or pd.isna(x) else f"{1e3 * x:.3g}"
-
-
-def markdown_fov(df, fov: float) -> str:
-    from experiments.report import markdown_table
-
-    sub = df[df["fov_deg"] == fov]
-    dev = ", ".join(sorted(set(sub["device"].dropna().astype(str))))
-    commits = ", ".join(sorted(set(sub["git_commit"].dropna().astype(str))))
-    text = (
-        f"# Comparison at FOV {fov:g}° × {fov:g}°\n\n"
-        "Every algorithm of a protocol and cell sees the same simulated maps (`experiments/compare.py`). "
-        "† = given the true plate scale (paper protocol: each map's scale; sensor: the focal length); "
-        "MVDT-SI is not, and the peers get the FOV only. Rates in %, Wilson 95 % interval in brackets "
-        "(points counted as independent). Time: batched wall time per map after compilation; latency: median "
-        "single-map call (peers: the solver's own solve time); ms. Storage: bytes that matching needs "
-        f"(peers: their database file), MB = 10⁶ B. Device: {dev}; commit(s): {commits}.\n"
-    )
-    for protocol in PROTOCOLS:
-        p = sub[sub["protocol"] == protocol]
-        if p.empty:
-            continue
-        text += f"\n## {protocol} protocol\n\n### Clean maps (σ = φ = 0)\n\n"
-        clean = p[(p["sigma"] == 0) & (p["phi"] == 0)]
-        rows = []
-        for _, r in sorted(clean.iterrows(), key=lambda kv: _order(kv[1]["label"])):
-            rows.append(
-                [
-                    r["label"],
-                    int(r["n_maps"]),
-                    _interval(r, "star_accuracy"),
-                    _interval(r, "map_success", 1),
-                    _interval(r, "wrong_id_rate", 3),
-                    _t(r["time_per_map_s"]),
-                    _t(r.get("latency_s")),
-                    f"{r['db_bytes'] / 1e6:.3f}",
-                ]
-            )
-        text += markdown_table(
-            [
-                "algorithm",
-                "maps",
-                "star accuracy %",
-                "map success %",
-                "wrong-ID %",
-                "time/map ms",
-                "latency ms",
-                "storage MB",
-            ],
-            rows,
-        )
-        cells = sorted(
-            {(int(a), int(b)) for a, b in zip(p["sigma"], p["phi"], strict=True)},
-            key=lambda c: (c[1] > 0 and c[0] == 0, c[0] + c[1], c),
-        )
-        text += (
-            "\n### Star accuracy % against false (σ) and missing (φ) stars\n\n"
-            "(map success % / wrong-ID % in the second table)\n\n"
-        )
-        header = ["algorithm", "maps"] + [f"σ={a} φ={b}" for a, b in cells]
-        rows, rows2 = [], []
-        for label in sorted(p["label"].unique(), key=_order):
-            g = p[p["label"] == label]
-            by = {(int(r["sigma"]), int(r["phi"])): r for _, r in g.iterrows()}
-            nm = ", ".join(str(int(v)) for v in sorted(g["n_maps"].unique()))
-            rows.append([label, nm] + [_pct(by[c]["star_accuracy"]) if c in by else "—" for c in cells])
-            rows2.append(
-                [label, nm]
-                + [
-                    f"{_pct(by[c]['map_success'], 1)} / {_pct(by[c]['wrong_id_rate'], 3)}" if c in by else "—"
-                    for c in cells
-                ]
-            )
-        text += markdown_table(header, rows) + "\n" + markdown_table(header, rows2)
-    return text
-
-
-def plot(df, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fovs = sorted(df["fov_deg"].unique())
-    prots = [p for p in PROTOCOLS if p in set(df["protocol"])]
-    fig, axes = plt.subplots(
-        len(prots), 2 * len(fovs), figsize=(4.2 * 2 * len(fovs), 3.6 * len(prots)), squeeze=False, sharey=True
-    )
-    labels = sorted(df["label"].unique(), key=_order)
-    colours = {lab: plt.cm.tab10(i % 10) for i, lab in enumerate(labels)}
-    for i, protocol in enumerate(prots):
-        for j, fov in enumerate(fovs):
-            for k, (xcol, other, name) in enumerate(
-                (("sigma", "phi", "false stars σ (φ = 0)"), ("phi", "sigma", "missing stars φ (σ = 0)"))
-            ):
-                ax = axes[i, 2 * j + k]
-                sub = df[(df["protocol"] == protocol) & (df["fov_deg"] == fov) & (df[other] == 0)]
-                for lab in labels:
-                    g = sub[sub["label"] == lab].sort_values(xcol)
-                    if len(g) < 2:
-                        continue
-                    c = colours[lab]
-                    ax.fill_between(
-                        g[xcol],
-                        100 * g["star_accuracy_lo"],
-                        100 * g["star_accuracy_hi"],
-                        color=c,
-                        alpha=0.2,
-                        linewidth=0,
-                    )
-                    ax.plot(g[xcol], 100 * g["star_accuracy"], "o-", color=c, label=lab, markersize=3.5)
-                ax.set_title(f"{protocol}, {fov:g}°: {name.split(' (')[0]}", fontsize=9)
-                ax.set_xlabel(name, fontsize=8)
-                ax.grid(alpha=0.3)
-                ax.set_xticks(sorted(set(int(x) for x in sub[xcol])) or [0])
-                ax.set_ylim(30, 101)
-                if 2 * j + k == 0:
-                    ax.set_ylabel("star accuracy %")
-    handles, names = [], []
-    for ax in axes.flat:
-        for h, nm in zip(*ax.get_legend_handles_labels(), strict=True):
-            if nm not in names:
-                handles.append(h)
-                names.append(nm)
-    fig.legend(handles, names, loc="lower center", ncol=min(5, len(names)), fontsize=8, frameon=False)
-    n = ", ".join(str(int(v)) for v in sorted(df["n_maps"].unique()))
-    fig.suptitle(
-        f"Star accuracy against false and missing stars, every algorithm\n({n} maps per point; "
-        "bands: Wilson 95 %; † = given the true plate scale)",
-        fontsize=10,
-    )
-    rows = math.ceil(len(names) / 5)
-    fig.tight_layout(rect=(0, 0.03 + 0.035 * rows, 1, 0.93))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-CSV_COLUMNS = [
-    "label",
-    "algorithm",
-    "mode",
-    "peer_order",
-    "scale_given",
-    "protocol",
-    "catalog",
-    "fov_deg",
-    "sigma",
-    "phi",
-    "n_maps",
-    "n_points",
-    "star_accuracy",
-    "star_accuracy_lo",
-    "star_accuracy_hi",
-    "map_success",
-    "map_success_lo",
-    "map_success_hi",
-    "wrong_id_rate",
-    "wrong_id_rate_lo",
-    "wrong_id_rate_hi",
-    "n_identified",
-    "time_per_map_s",
-    "latency_s",
-    "compile_s",
-    "db_bytes",
-    "device",
-    "git_commit",
-    "library_sha1",
-    "timestamp",
-]
-
-
-def write_outputs(results_dir) -> list[Path]:
-    """``tables/compare_fov<F>.md``, ``tables/compare.csv``, ``figures/compare_false_missing.png``."""
-    from experiments.report import _write_csv, _write_text
-
-    results_dir = Path(results_dir)
-    df = load_compare(results_dir)
-    if df.empty:
-        return []
-    written = []
-    tables = results_dir / "tables"
-    for fov in sorted(df["fov_deg"].unique()):
-        written.append(_write_text(tables / f"compare_fov{fov:g}.md", markdown_fov(df, float(fov))))
-    d = df.reindex(columns=CSV_COLUMNS).sort_values(["fov_deg", "protocol", "sigma", "phi", "label"])
-    written.append(_write_csv(tables / "compare.csv", d))
-    written.append(plot(df, results_dir / "figures" / "compare_false_missing.png"))
-    return written
 
 
 # ----------------------------------------------------------------------------------------------

@@ -14,7 +14,7 @@ scale given) and writes, for the paper protocol:
   (phi = 0) and 0..5 missing stars (sigma = 0), one line per algorithm with Wilson 95 % bands, for
   every FOV with at least two points on a curve (the paper's Fig. 9 is at 16 deg);
 - when ``records/compare`` exists, the comparison's ``tables/compare_*`` and
-  ``figures/compare_false_missing.png`` (:func:`experiments.compare.write_outputs`); its baselines
+  ``figures/compare_false_missing.png`` (:func:`experiments.compare_tables.write_outputs`); its baselines
   (given the true plate scale, so labelled "(scale given)") join Tables 1-2 and Fig. 9.
 """
 
@@ -23,9 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -35,7 +33,10 @@ if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax (a pinn
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from experiments import records  # noqa: E402
+from experiments import compare_tables, records  # noqa: E402
+from experiments.tables import atomic_write, markdown_table  # noqa: E402
+from experiments.tables import write_csv as _write_csv  # noqa: E402
+from experiments.tables import write_text as _write_text  # noqa: E402
 
 # ----------------------------------------------------------------------------------------------
 # The paper's published numbers (Sun & Zhou 2020, Sensors 20(4):1027; transcribed in SPEC.md).
@@ -157,34 +158,6 @@ def _order_key(label: str, paper_key: str, mode: str):
 
 def _num(x, fmt="{:.3g}") -> str:
     return "—" if x is None or pd.isna(x) else fmt.format(x)
-
-
-def markdown_table(header: list[str], rows: list[list[str]]) -> str:
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
-    return "\n".join(out) + "\n"
-
-
-def _atomic_write(path: Path, write) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def _write_text(path: Path, text: str) -> Path:
-    return _atomic_write(path, lambda tmp: Path(tmp).write_text(text))
-
-
-def _write_csv(path: Path, df: pd.DataFrame) -> Path:
-    return _atomic_write(path, lambda tmp: df.to_csv(tmp, index=False, float_format="%.6g"))
 
 
 def _provenance(df: pd.DataFrame) -> str:
@@ -451,7 +424,7 @@ def plot_fig9(d: pd.DataFrame, fov_deg: float, path: Path) -> Path:
     fig.suptitle(f"Star accuracy vs false / missing stars, FOV {fov_deg:g}° × {fov_deg:g}°, "
                  f"paper protocol ({n} maps per point; bands: Wilson 95 %)", fontsize=11)
     fig.tight_layout(rect=(0, 0.07, 1, 0.96))
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
     return path
 
@@ -700,9 +673,7 @@ def build_report(results_dir="results") -> list[Path]:
                                    _markdown_fig9(d, float(fov), _provenance(df[df["fov_deg"] == fov]))))
         written.append(plot_fig9(d, float(fov), figures / f"{stem}.png"))
     if (results_dir / "records" / "compare").exists():  # the comparison's tables and figure
-        from experiments import compare
-
-        written += compare.write_outputs(results_dir)
+        written += compare_tables.write_outputs(results_dir)
     return written
 
 

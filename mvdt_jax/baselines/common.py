@@ -217,6 +217,7 @@ def observed_geometry(
     scale=None,
     f_px=None,
     width_px=None,
+    height_px=None,
     parity="physical",
     fov_deg=None,
     tol=None,
@@ -226,9 +227,10 @@ def observed_geometry(
 
     Paper protocol: ``scale`` ``[B]`` or scalar (coordinates = tangent-plane units x scale about the
     map centre; the frame is the circle of radius ``r_max(fov_deg)``). Sensor protocol: ``f_px``
-    (focal length in pixels, ``[B]`` or scalar) and ``width_px`` (square frame, the boresight at
-    its centre). ``parity``: ``"physical"`` (a camera image, x right and rows down, or a right-handed
-    plane) or ``"mirrored"`` (its mirror image, flipped here; SPEC "Parity").
+    (focal length in pixels, ``[B]`` or scalar), ``width_px`` and ``height_px`` (default: a
+    square frame; the boresight at its centre ``(W/2, H/2)``). ``parity``: ``"physical"`` (a camera
+    image, x right and rows down, or a right-handed plane) or ``"mirrored"`` (its mirror image,
+    flipped here; SPEC "Parity").
     ``tol`` defaults to 1e-5 rad (paper) or 2 px / f (sensor); ``match_tol`` to 1.5 x tol.
     """
     xy = np.asarray(xy, dtype=np.float64)
@@ -247,11 +249,12 @@ def observed_geometry(
         if width_px is None:
             raise ValueError("the sensor geometry needs width_px")
         f = np.broadcast_to(np.asarray(f_px, np.float64), (b,))[:, None]
-        c = float(width_px) / 2.0
-        xi = (xy[..., 0] - c) / f
-        eta = (c - xy[..., 1]) / f if mirrored else (xy[..., 1] - c) / f
-        half = c / f[:, 0]  # tangent half-width of the square frame
-        edge = np.minimum(half[:, None] - np.abs(xi), half[:, None] - np.abs(eta))
+        cx = float(width_px) / 2.0
+        cy = cx if height_px is None else float(height_px) / 2.0
+        xi = (xy[..., 0] - cx) / f
+        eta = (cy - xy[..., 1]) / f if mirrored else (xy[..., 1] - cy) / f
+        half_x, half_y = cx / f, cy / f  # tangent half-width and half-height of the frame
+        edge = np.minimum(half_x - np.abs(xi), half_y - np.abs(eta))
         if tol is None:
             tol = SENSOR_TOL_PX / float(np.min(f))
     else:

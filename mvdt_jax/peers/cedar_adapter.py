@@ -74,6 +74,7 @@ def solve(
     parity: str = "physical",
     order: str = "random",
     truth=None,
+    flux=None,
     seed: int = 0,
     solve_timeout_ms: int = 5000,
     timeout_s: float = 3600,
@@ -83,11 +84,11 @@ def solve(
     first and takes no brightness values, so ``"brightest"`` is the order alone. ``wall_s`` is the
     batch's wall time (interpreter start and database load included) divided by the maps.
     ``parity`` as there: a mirrored frame is flipped into a camera image before cedar-solve sees it.
-    ``height_px`` defaults to ``width_px`` (a square frame)."""
+    ``height_px`` defaults to ``width_px`` (a square frame); ``flux`` as there."""
     xy = np.asarray(xy, np.float64)
     valid = np.asarray(valid, bool)
     b, n = valid.shape
-    orders, _ = frame_orders(valid, order, truth, db.mag_of, seed)
+    orders, _ = frame_orders(valid, order, truth, db.mag_of, seed, flux=flux)
     check_parity(parity)
     height_px = width_px if height_px is None else int(height_px)
     pts = []

@@ -56,16 +56,31 @@ def peer_available(name: str) -> bool:
     raise ValueError(f"unknown peer {name!r}")
 
 
-def frame_orders(valid, order: str, truth, mag_of: dict, seed: int):
+def frame_orders(valid, order: str, truth, mag_of: dict, seed: int, flux=None):
     """The centroid order each adapter hands its solver: per map the valid point indices and their
-    magnitudes (``None`` for ``order="random"``, the frame's own order, no brightness). Raises
-    ``ValueError`` for an unknown order, or ``"brightest"`` without ``truth``."""
+    magnitudes (``None`` for ``order="random"``, the frame's own order, no brightness).
+
+    ``order="brightest"``: with ``flux [B, N]`` (a camera frame's measured fluxes) the points brightest
+    first and magnitudes ``-2.5 log10(flux)``; without, the catalog magnitudes of ``truth``
+    (:func:`brightness_order`). Raises ``ValueError`` for an unknown order, or ``"brightest"`` with
+    neither ``flux`` nor ``truth``."""
     if order not in PEER_ORDERS:
         raise ValueError(f"order must be one of {PEER_ORDERS}, got {order!r}")
     if order == "random":
         return [np.nonzero(v)[0] for v in valid], [None] * valid.shape[0]
+    if flux is not None:
+        flux = np.asarray(flux, np.float64)
+        if flux.shape != valid.shape:
+            raise ValueError(f"flux must have the shape of valid {valid.shape}, got {flux.shape}")
+        orders, mags = [], []
+        for v, fl in zip(valid, flux, strict=True):
+            idx = np.nonzero(v)[0]
+            idx = idx[np.argsort(-fl[idx], kind="stable")]
+            orders.append(idx)
+            mags.append(-2.5 * np.log10(np.maximum(fl[idx], 1e-30)))
+        return orders, mags
     if truth is None:
-        raise ValueError("order='brightest' needs truth (to know the magnitudes)")
+        raise ValueError("order='brightest' needs truth (to know the magnitudes) or flux")
     return brightness_order(valid, np.asarray(truth), np.vectorize(mag_of.get, otypes=[float]),
                             np.random.default_rng(seed))
 

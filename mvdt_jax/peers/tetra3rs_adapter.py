@@ -90,9 +90,11 @@ def solve(
     valid,
     *,
     width_px: int,
+    height_px: int | None = None,
     parity: str = "physical",
     order: str = "random",
     truth=None,
+    flux=None,
     seed: int = 0,
     solve_timeout_ms: int = 5000,
     **solve_kwargs,
@@ -106,23 +108,26 @@ def solve(
     ``order="random"``: the valid centroids in the frame's own (random) order, no brightness.
     ``order="brightest"``: brightest first with a brightness column (flux ``10^(-0.4 m)``); needs
     ``truth`` to know each centroid's magnitude (false stars get one, see
-    :func:`mvdt_jax.peers.common.brightness_order`)."""
+    :func:`mvdt_jax.peers.common.brightness_order`), or ``flux [B, N]`` (measured fluxes, as camera
+    frames carry) to take the order and brightness from. ``height_px`` defaults to ``width_px``; the
+    image centre is ``(W/2, H/2)``."""
     xy = np.asarray(xy, np.float64)
     valid = np.asarray(valid, bool)
     b, n = valid.shape
-    orders, mags = frame_orders(valid, order, truth, db.mag_of, seed)
+    orders, mags = frame_orders(valid, order, truth, db.mag_of, seed, flux=flux)
+    height_px = width_px if height_px is None else int(height_px)
     labels = np.full((b, n), -1, np.int32)
     solve_ms = np.zeros(b)
     wall = np.zeros(b)
     status = np.empty(b, dtype=object)
     check_parity(parity)
-    c = width_px / 2.0
+    half_w, half_h = width_px / 2.0, height_px / 2.0
     for i in range(b):
         t0 = time.perf_counter()
         idx = orders[i]
         p = xy[i, idx]
-        cx = p[:, 0] - c
-        cy = (c - p[:, 1]) if parity == "mirrored" else (p[:, 1] - c)
+        cx = p[:, 0] - half_w
+        cy = (half_h - p[:, 1]) if parity == "mirrored" else (p[:, 1] - half_h)
         arr = (
             np.stack([cx, cy], axis=1)
             if mags[i] is None
@@ -136,7 +141,7 @@ def solve(
             arr,
             fov_estimate_deg=db.fov_deg,
             image_width=int(width_px),
-            image_height=int(width_px),
+            image_height=int(height_px),
             solve_timeout_ms=solve_timeout_ms,
             **solve_kwargs,
         )
