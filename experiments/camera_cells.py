@@ -148,11 +148,14 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
                 pad = n_batches * bs - s.n_maps
                 xy = np.pad(np.asarray(maps.xy), ((0, pad), (0, 0), (0, 0)))
                 valid = np.pad(np.asarray(maps.valid), ((0, pad), (0, 0)))
+                # the measured fluxes: used by reference="brightest" only (algorithm.options)
+                flux = np.pad(np.asarray(maps.info["flux"]), ((0, pad), (0, 0)))
 
-                def call(b, xy=xy, valid=valid, key_refs=key_refs, db=db, bs=bs):
+                def call(b, xy=xy, valid=valid, flux=flux, key_refs=key_refs, db=db, bs=bs):
                     t = time.perf_counter()
-                    res = mj.identify(db, xy[b * bs:(b + 1) * bs], valid[b * bs:(b + 1) * bs], lam=s.lam,
-                                      mode=s.mode, key=jax.random.fold_in(key_refs, b), **extra, **options)
+                    sl = slice(b * bs, (b + 1) * bs)
+                    res = mj.identify(db, xy[sl], valid[sl], lam=s.lam, mode=s.mode, flux=flux[sl],
+                                      key=jax.random.fold_in(key_refs, b), **extra, **options)
                     jax.block_until_ready(res.labels)
                     return res, time.perf_counter() - t
 

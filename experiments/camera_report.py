@@ -18,7 +18,7 @@ if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax still w
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from experiments import records  # noqa: E402
+from experiments import compare_tables, records  # noqa: E402
 
 TARGET_SUCCESS = 0.99  # the recommended depth: the shallowest with at least this map success at the limit
 
@@ -30,20 +30,50 @@ def _preset_fovs() -> dict:
             for p in (ROOT / "conf" / "camera").glob("*.yaml")}
 
 
+def camera_label(r: dict) -> str:
+    """The row name of a camera record: the algorithm, MVDT-SI's mode, λ and options, a peer's order
+    (``compare_tables.row_label``), † where the true plate scale was given."""
+    if str(r.get("algorithm", "")).startswith("MVDT"):
+        label = f"{r['algorithm']} {r.get('mode') or ''}".strip()
+        if str(r.get("lambda", "N")) != "N":
+            label += f" λ={r['lambda']}"
+        opts = {k: v for k, v in (r.get("options") or {}).items() if k != "skip_ranks"}
+        if opts.get("reference") == "brightest":
+            label += " (brightest references)"
+            opts.pop("reference")
+        if opts:
+            label += " " + ",".join(f"{k}={v}" for k, v in sorted(opts.items()))
+        return label
+    return compare_tables.row_label(r)
+
+
 def camera_frame(results_dir) -> pd.DataFrame:
-    rows = [r for r in records.load_records(Path(results_dir) / "records" / "sweep")
+    """Every camera-protocol record: MVDT-SI from the sweep, the baselines and peers from the
+    comparison (``experiments/compare.py protocols=[camera]``) on the same frames."""
+    results_dir = Path(results_dir)
+    rows = [r for r in records.load_records(results_dir / "records" / "sweep")
             if r.get("protocol") == "camera"]
+    rows += [r for r in records.load_records(results_dir / "records" / "compare")
+             if r.get("protocol") == "camera" and compare_tables.finished(r)
+             and not str(r.get("algorithm", "")).startswith("MVDT")]
     preset_fov = _preset_fovs()
     if not rows:
         return pd.DataFrame()
     df = pd.DataFrame(rows)
-    df["label"] = df["algorithm"] + " " + df["mode"].fillna("")
+    df["label"] = [camera_label(r) for r in rows]
     # a preset run with its FOV or distortion changed is a camera of its own
     k1 = df["camera"].map(lambda c: float(c.get("k1", 0.0)))
     df["camera_key"] = [n + ("" if f == preset_fov.get(n, f) else f"_fov{f:g}")
                         + ("" if k == 0 else f"_k1{k:g}")
                         for n, f, k in zip(df["camera_name"], df["fov_deg"], k1, strict=True)]
     return df
+
+
+def _row_order(label: str) -> tuple:
+    for i, p in enumerate(("MVDT-SI faithful", "MVDT-SI improved", "GMV", "Pyramid", "tetra3rs", "cedar")):
+        if label.startswith(p):
+            return (i, label)
+    return (9, label)
 
 
 def _grid(sub: pd.DataFrame, col: str) -> pd.DataFrame:
@@ -63,14 +93,15 @@ def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = sorted(df["label"].unique())
-    fig, axes = plt.subplots(2, len(labels), figsize=(4.2 * len(labels), 7.2), squeeze=False)
+    labels = sorted(df["label"].unique(), key=_row_order)
+    # one row per algorithm: map success | wrong-ID rate
+    fig, axes = plt.subplots(len(labels), 2, figsize=(9.0, 3.3 * len(labels)), squeeze=False)
     for j, lab in enumerate(labels):
         sub = df[df["label"] == lab]
         for i, (col, title, cmap, vmax) in enumerate((("map_success", "map success %", "viridis", 100.0),
                                                       ("wrong_id_rate", "wrong-ID rate %", "magma_r", None))):
             g = _grid(sub, col) * 100.0
-            ax = axes[i, j]
+            ax = axes[j, i]
             top = vmax or max(float(np.nanmax(g.values)), 0.1)
             im = ax.imshow(g.values, origin="lower", cmap=cmap, vmin=0.0, vmax=top, aspect="auto")
             ax.set_xticks(range(len(g.columns)), [f"{v:g}" for v in g.columns])
@@ -82,11 +113,11 @@ def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
                             va="center", fontsize=7, color="w" if dark else "k")
             ax.set_xlabel("detection limit (50 %, V)")
             ax.set_ylabel("catalog depth (V)")
-            ax.set_title(f"{lab}: {title}", fontsize=9)
             fig.colorbar(im, ax=ax, shrink=0.8)
-    n = int(df["n_maps"].iloc[0])
-    fig.suptitle(f"camera {camera}: {n} frames per cell (camera protocol)", fontsize=11)
-    fig.tight_layout()
+            ax.set_title(f"{lab} ({int(sub['n_maps'].iloc[0])} frames): {title}", fontsize=9)
+    fig.suptitle(f"camera {camera}: camera protocol, catalog depth x detection limit\n"
+                 "(† = given the true plate scale)", fontsize=11)
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / len(labels) / 3.3))  # room for the two-line title
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
@@ -117,8 +148,12 @@ def build_camera_report(results_dir="results") -> list[Path]:
     (results_dir / "figures").mkdir(parents=True, exist_ok=True)
     written = []
     lines = ["# Camera protocol: map success over catalog depth x detection limit", "",
-             "Regenerate: `python experiments/sweep.py -m protocol=camera catalog=hipparcos grid=depth "
-             "mode=faithful,improved [camera=...]` (conf/camera/, conf/grid/depth.yaml). Rows: the guide "
+             "Regenerate: MVDT-SI `python experiments/sweep.py -m protocol=camera catalog=hipparcos "
+             "grid=depth mode=faithful,improved [camera=...]` (conf/camera/, conf/grid/depth.yaml); the "
+             "baselines and peers on the same frames `python experiments/compare.py protocols=[camera] "
+             "algorithms=[gmv,pyramid,tetra3rs]` and `... algorithms=[cedar] peer_orders=[brightest]` "
+             "(† = given the true plate scale; the peers get the FOV and, brightest first, the frames' "
+             "fluxes). Then `python experiments/camera_report.py`. Rows: the guide "
              "catalog (Hipparcos) to V <= depth; columns: the camera's 50 % detection magnitude. Cells: map "
              "success % / wrong-ID rate % (a frame is a success when every point is right: its catalog id, "
              "or -1 for a false detection and for a real star the catalog does not hold).", ""]
@@ -126,13 +161,14 @@ def build_camera_report(results_dir="results") -> list[Path]:
             "map_success", "map_success_lo", "map_success_hi", "wrong_id_rate", "star_accuracy",
             "detections_per_frame",
             "n_guide", "n_not_in_catalog", "n_false", "n_wrong_guide", "n_wrong_not_in_catalog",
-            "n_wrong_false", "time_per_map_s", "git_commit"]
+            "n_wrong_false", "git_commit"]
     order = ["camera_key", "label", "catalog_mag_limit", "detect_limit"]
     df[[c for c in keep if c in df]].sort_values(order).to_csv(results_dir / "tables" / "camera_depth.csv",
                                                                 index=False)
     written.append(results_dir / "tables" / "camera_depth.csv")
     for camera, cdf in df.groupby("camera_key"):
-        for lab, sub in cdf.groupby("label"):
+        for lab in sorted(cdf["label"].unique(), key=_row_order):
+            sub = cdf[cdf["label"] == lab]
             ms, wr = _grid(sub, "map_success"), _grid(sub, "wrong_id_rate")
             n = int(sub["n_maps"].iloc[0])
             lines += [f"## {camera}: {lab} ({n} frames per cell)", "",

@@ -345,6 +345,8 @@ class Runner:
                     parity=parity,
                     check=False,
                     **extra,
+                    **({"flux": jnp.pad(jnp.asarray(info["flux"][sl]), ((0, pad), (0, 0)))} if "flux" in info
+                       else {}),
                 )
                 out.append(np.asarray(jax.block_until_ready(res.labels))[: bs - pad])
             labels = np.concatenate(out)

@@ -8,7 +8,8 @@ runs the copy compiled for the smallest padding that holds its maps' valid point
 Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, translation):
 1. 4 nearest valid neighbours of every point ``[N, 4]``.
 2. references ``[R]``: all valid points (``lam=None`` or ``N <= lam``) or ``lam`` of them chosen at
-   random (faithful) / nearest the centroid first (``reference="centre"``).
+   random (faithful) / nearest the centroid first (``reference="centre"``) / brightest first
+   (``reference="brightest"``, with ``identify(..., flux=...)``).
 3. features ``[R, V, 12]``: view 1 uses (M0, M1, M2, M3), view 2 (M0, M2, M3, M4).
 4. matching ``[Q]``: ``s = min_k sum_c |F_c - H_kc|`` (eq. 6, angles in radians) by exact brute
    force over all ``K`` or in a window of the ``W`` guide stars whose edge-length sum (eq. 8) is
@@ -47,7 +48,7 @@ MODES = ("faithful", "improved")
 PARITIES = ("physical", "mirrored", "auto")
 MIRROR_FLIP = np.array([1.0, -1.0], np.float32)
 MATCHERS = ("window", "brute")
-REFERENCE_RULES = ("random", "centre")
+REFERENCE_RULES = ("random", "centre", "brightest")
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
 # the camera fit frees the optical centre only with this many labelled stars: with fewer (a first fit
 # from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
@@ -123,8 +124,9 @@ class MVDTConfig:
     lam: reference stars per map (None = all N); views: 1 or 2; triangles: 1 or 2 per view;
     matcher: "window" or "brute"; window: candidates per window search; box: verification box side
     in standardised units; strip: guide neighbours tested per point in verification (0 = all M);
-    reference: "random" (faithful) or "centre"; chunk: maps vectorised at once; buckets: kernels for
-    maps of different sizes (:func:`size_buckets`; 1 = every map at the batch's padded size).
+    reference: "random" (faithful), "centre" or "brightest" (needs ``flux``); chunk: maps vectorised at
+    once; buckets: kernels for maps of different sizes (:func:`size_buckets`; 1 = every map at the
+    batch's padded size).
     Improved-mode switches: n_cand: guide candidates kept per view (top-k of eq. 6); verify_top: verify
     only the hypotheses with the smallest s (0 = all); one_to_one: one point per catalog star; refine:
     camera fit + relabel against the catalog stars in the field (refine_rounds times); fit_centre /
@@ -220,12 +222,13 @@ def select_references(xy, valid, key, n_refs: int, rule: str, draws=None):
 
     ``random``: a uniformly random subset of the valid points (all of them when ``R >= N_valid``),
     ranked by ``draws [N]`` (uniform on [0, 1), one per point) or, without them, by draws from ``key``;
-    ``centre``: the valid points nearest the centroid of the valid points first.
+    ``centre``: the valid points nearest the centroid of the valid points first;
+    ``brightest``: the valid points in ascending ``draws`` (minus the normalised flux: brightest first).
     """
     n = xy.shape[0]
     if n_refs >= n:
         return jnp.arange(n), valid
-    if rule == "random":
+    if rule in ("random", "brightest"):
         u = jax.random.uniform(key, (n,)) if draws is None else draws
         score = jnp.where(valid, u, 2.0)
     else:
@@ -552,8 +555,9 @@ def hypothesis_sub_chunk(s: int, chunk: int) -> int:
     return math.gcd(chunk, 1 << (m.bit_length() - 1))  # a divisor of chunk
 
 
-def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
-    """Identify ``[B, N]`` maps in chunks of ``cfg.chunk`` (``B`` a multiple of it, or below it).
+def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, flux=None):
+    """Identify ``[B, N]`` maps in chunks of ``cfg.chunk`` (``B`` a multiple of it, or below it);
+    ``flux [B, N]`` (brightness, larger = brighter) ranks the references of ``reference="brightest"``.
 
     Every cost of a map grows with its padded size ``N`` (``N`` references, each verified against
     ``N`` points), so the maps are sorted by their number of valid points, each map's valid points are
@@ -569,7 +573,11 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
     b, n = xy.shape[:2]
     chunk = min(cfg.chunk, b)
     one = partial(_identify_one, db=db, cfg=cfg)
-    if cfg.lam is None or cfg.reference != "random" or cfg.lam >= n:
+    if cfg.reference == "brightest" and cfg.lam is not None and cfg.lam < n:
+        # brightest first: the flux scaled into [-1, 0] per map, so invalid points (2.0) stay last
+        f = jnp.where(valid, flux.astype(xy.dtype), 0.0)
+        draws = -f / jnp.maximum(jnp.max(f, axis=1, keepdims=True), jnp.finfo(xy.dtype).tiny)
+    elif cfg.lam is None or cfg.reference != "random" or cfg.lam >= n:
         draws = jnp.zeros((b, n), xy.dtype)  # unused: no random choice
     else:
         draws = jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
@@ -623,18 +631,18 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig):
 
 
 @partial(jax.jit, static_argnames=("cfg", "n_devices"))
-def _identify_batch(db, xy, valid, keys, centres, cfg: MVDTConfig, n_devices: int = 1):
+def _identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, n_devices: int = 1):
     global _trace_count
     _trace_count += 1
     if n_devices <= 1:
-        return _map_chunks(db, xy, valid, keys, centres, cfg)
+        return _map_chunks(db, xy, valid, keys, centres, cfg, flux)
     # the batch axis is split over the devices; the database is replicated
     mesh = Mesh(np.array(jax.devices()[:n_devices]), ("maps",))
     spec = PartitionSpec("maps")
     fn = jax.shard_map(partial(_map_chunks, cfg=cfg), mesh=mesh,
-                       in_specs=(PartitionSpec(), spec, spec, spec, spec), out_specs=spec,
+                       in_specs=(PartitionSpec(), spec, spec, spec, spec, spec), out_specs=spec,
                        check_vma=False)
-    return fn(db, xy, valid, keys, centres)
+    return fn(db, xy, valid, keys, centres, flux)
 
 
 def check_points(xy, valid=None):
@@ -683,8 +691,8 @@ def make_config(lam=None, mode="faithful", **overrides) -> MVDTConfig:
 
 def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: str = "faithful", key=None,
              *, parity: str = "physical", config: MVDTConfig | None = None, check: bool = True,
-             devices: int | None = None, optical_centre=None, focal=None, y_down: bool | None = None,
-             **overrides) -> Identification:
+             devices: int | None = None, optical_centre=None, focal=None, flux=None,
+             y_down: bool | None = None, **overrides) -> Identification:
     """Identify star maps with MVDT-SI.
 
     Args:
@@ -713,6 +721,9 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
             scalar or ``[B]``; where given, improved mode rejects a solution whose fitted focal length
             is off by more than ``max_focal_error`` (a wrong match rarely has the right plate scale).
             Default: unknown, as the paper assumes.
+        flux: ``[N]`` / ``[B, N]`` brightness of each point (any unit, larger = brighter; e.g. a
+            detection's flux). Used by ``reference="brightest"`` only (required there): the ``lam``
+            brightest points are the references. Other configurations ignore it.
         devices: how many local devices share the batch axis (default: all; the batch is padded
             with empty maps to a multiple of it). Results do not depend on it.
         **overrides: fields of :class:`MVDTConfig` (``matcher="brute"``, ``window=64``, ...).
@@ -724,7 +735,8 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
     parity = resolve_parity(parity, y_down)
     if parity == "auto":
         both = [identify(db, xy, valid, config=cfg, key=key, parity=p, check=check, devices=devices,
-                         optical_centre=optical_centre, focal=focal) for p in ("physical", "mirrored")]
+                         optical_centre=optical_centre, focal=focal, flux=flux)
+                for p in ("physical", "mirrored")]
         return choose_parity(*both)
     if check:
         xy, valid, single = check_points(xy, valid)
@@ -754,12 +766,21 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
             raise ValueError(f"focal must be a positive finite scalar or [{b}] array, got {focal!r}")
         focals = np.broadcast_to(focals, (b, 1))
     centres = np.concatenate([centres, focals], axis=1)  # [B, 3]: the camera's known parts
+    if cfg.reference == "brightest" and flux is None:
+        raise ValueError("reference='brightest' needs flux= (the brightness of each point)")
     if n == 0 or b == 0:  # nothing to identify: run one empty padded map for the output structure
         res = identify(db, np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), bool), config=cfg, check=False,
-                       devices=1, parity=parity)
+                       devices=1, parity=parity, flux=np.zeros((1, 1), np.float32))
         res = jax.tree_util.tree_map(lambda a: jnp.repeat(a, b, axis=0), res)
         res = res._replace(labels=res.labels[:, :n], residual_arcsec=res.residual_arcsec[:, :n])
         return jax.tree_util.tree_map(lambda a: a[0], res) if single else res
+    if cfg.reference == "brightest":
+        flux = np.asarray(flux, np.float32)
+        if flux.size != b * n or not np.all(np.isfinite(flux)):
+            raise ValueError(f"flux must be finite with the shape of valid [{b}, {n}], got {flux.shape}")
+        flux = flux.reshape(b, n)
+    else:
+        flux = np.zeros((b, n), np.float32)  # not used: one kernel signature either way
     if key is None:
         key = jax.random.PRNGKey(0)
     elif isinstance(key, int | np.integer):
@@ -779,7 +800,9 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
     if pad:
         xy, valid, keys = _pad_batch(xy, valid, keys, pad)
         centres = np.concatenate([centres, np.zeros((pad, 3), np.float32)])
-    res = _identify_batch(db, xy, valid, keys, jnp.asarray(centres), cfg, n_devices=n_dev)
+        flux = np.concatenate([flux, np.zeros((pad, n), np.float32)])
+    res = _identify_batch(db, xy, valid, keys, jnp.asarray(centres), jnp.asarray(flux), cfg,
+                          n_devices=n_dev)
     if mirrored:  # the kernel solved the flipped frame: its centre back in input coordinates
         res = _mark_mirrored(res)
     if pad or single:
