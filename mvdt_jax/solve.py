@@ -18,10 +18,12 @@ is reported as such (all labels -1 and a message), never with a guessed answer.
 from __future__ import annotations
 
 import functools
+import json
 import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -167,6 +169,39 @@ def auto_mag_limit(n_points: int, camera: Camera, catalog: str = "hipparcos") ->
     return float(grid[enough[0]] if enough.size else grid[-1])
 
 
+RECOMMENDED_DEPTH_FILE = Path(__file__).resolve().parent / "data" / "recommended_depth.json"
+PRESET_FOV_TOLERANCE = 0.02  # a frame is a preset camera's when its size matches and its FOV is this close
+
+
+@functools.lru_cache(maxsize=4)
+def _recommendations(path: str) -> dict:
+    try:
+        return dict(json.loads(Path(path).read_text(encoding="utf-8")).get("cameras", {}))
+    except (OSError, ValueError):
+        return {}
+
+
+def recommended_mag_limit(camera: Camera, path=None) -> tuple[float, str] | None:
+    """The measured catalog depth for a camera preset's frames: ``(V limit, preset name)`` when
+    ``camera`` has a preset's width and height and its FOV within ``PRESET_FOV_TOLERANCE``, else
+    ``None``. The depths come from the camera protocol's grids (``python experiments/camera_report.py``
+    writes ``mvdt_jax/data/recommended_depth.json``; docs/EXPERIMENTS.md)."""
+    for name, r in sorted(_recommendations(str(path or RECOMMENDED_DEPTH_FILE)).items()):
+        if (int(r["width_px"]), int(r["height_px"])) == (int(camera.width_px), int(camera.height_px)) and \
+                abs(float(camera.fov_deg) / float(r["fov_deg"]) - 1.0) <= PRESET_FOV_TOLERANCE:
+            return float(r["mag_limit"]), name
+    return None
+
+
+def choose_mag_limit(n_points: int, camera: Camera, catalog: str = "hipparcos") -> tuple[float, str]:
+    """``--mag-limit auto``: a preset camera's measured depth (:func:`recommended_mag_limit`, rule
+    ``"preset NAME"``), else the density rule (:func:`auto_mag_limit`, rule ``"auto"``)."""
+    rec = recommended_mag_limit(camera)
+    if rec is not None and catalog == "hipparcos":
+        return rec[0], f"preset {rec[1]}"
+    return auto_mag_limit(n_points, camera, catalog), "auto"
+
+
 def check_mag_limit(catalog: str, mag_limit):
     """``mag_limit`` checked for ``catalog``: ``None``/``"auto"`` or a number in ``MAG_LIMIT_RANGE``."""
     if mag_limit is None or mag_limit == "auto":
@@ -237,7 +272,8 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
         frames: :class:`Frame` s (centroids in pixels, see the module docstring).
         camera: the :class:`Camera` (its FOV, size, centre and parity are shared by the frames).
         catalog: ``"hipparcos"`` or ``"contest2019"``; mag_limit: catalog depth (V) for hipparcos, or
-            ``None``/``"auto"``: :func:`auto_mag_limit` of the median number of points per frame.
+            ``None``/``"auto"``: :func:`choose_mag_limit` (a preset camera's measured depth, else
+            :func:`auto_mag_limit` of the median number of points per frame).
         mode: ``"improved"`` (default) or ``"faithful"``; lam: λ (``None`` = all points); seed: the
             random reference choice when ``N > λ``.
         capacity: static point capacity (default: the next power of two >= the largest frame, at
@@ -265,7 +301,7 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
     depth = check_mag_limit(catalog, mag_limit)
     depth_rule = "given"
     if depth is None and catalog == "hipparcos":
-        depth, depth_rule = auto_mag_limit(int(np.median(counts)), camera, catalog), "auto"
+        depth, depth_rule = choose_mag_limit(int(np.median(counts)), camera, catalog)
     elif depth is None:
         depth_rule = "fixed"
     ranks = SPARSE["skip_ranks"] if mode == "improved" else 4
@@ -482,7 +518,7 @@ class Solver:
     ``solver.solve_many(frames)`` (one batched call). Frames are padded to ``capacity`` points (static:
     one compilation for every frame of up to that many points); a frame with more points keeps its
     ``capacity`` brightest where fluxes are given, and raises otherwise. ``mag_limit=None`` takes
-    :func:`auto_mag_limit` of ``expected_points`` (default: the capacity / 2).
+    :func:`choose_mag_limit` of ``expected_points`` (default: the capacity / 2).
     """
 
     def __init__(self, camera: Camera, *, catalog: str = "hipparcos", mag_limit=None,
@@ -495,7 +531,7 @@ class Solver:
         self.capacity = capacity
         depth = check_mag_limit(catalog, mag_limit)
         if depth is None and catalog == "hipparcos":
-            depth = auto_mag_limit(expected_points or capacity // 2, self.camera, catalog)
+            depth, _ = choose_mag_limit(expected_points or capacity // 2, self.camera, catalog)
         self.mag_limit = depth
         ranks = SPARSE["skip_ranks"] if mode == "improved" else 4
         self.cat, self.db = catalog_database(catalog, float(self.camera.fov_deg), depth, ranks)

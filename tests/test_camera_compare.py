@@ -130,3 +130,19 @@ def compare_cfg(overrides):
 
     with initialize_config_dir(version_base="1.3", config_dir=str(compare.CONF_DIR), job_name="test"):
         return compose("compare", overrides=list(overrides))
+
+
+def test_preset_recommendation_is_the_best_depth_at_the_preset_limit():
+    import pandas as pd
+
+    limit = load_camera_preset("esa_tetra3").detect_mag50
+    rows = [dict(camera_key="esa_tetra3", label="MVDT-SI improved", detect_limit=limit, catalog_mag_limit=d,
+                 map_success=ms, map_success_lo=ms - 0.02, wrong_id_rate=0.0, n_maps=1000, git_commit="x")
+            for d, ms in ((6.5, 0.7), (7.0, 0.9), (7.5, 0.9), (8.0, 0.85))]
+    rows.append(dict(rows[0], detect_limit=limit + 0.5, catalog_mag_limit=6.0, map_success=1.0))  # other limit
+    rows.append(dict(rows[0], label="Pyramid †", catalog_mag_limit=6.0, map_success=1.0))  # other algorithm
+    rec = camera_report.preset_recommendations(pd.DataFrame(rows))
+    assert set(rec) == {"esa_tetra3"}
+    r = rec["esa_tetra3"]
+    assert r["mag_limit"] == 7.0 and r["map_success"] == 0.9 and not r["meets_target"]  # tie: shallower
+    assert r["depths_tried"] == [6.5, 7.0, 7.5, 8.0] and (r["width_px"], r["height_px"]) == (1024, 768)

@@ -22,7 +22,9 @@ from mvdt_jax.solve import (
     Solver,
     auto_mag_limit,
     check_mag_limit,
+    choose_mag_limit,
     coincidence_probability,
+    recommended_mag_limit,
     solve_frames,
 )
 
@@ -197,6 +199,34 @@ def test_camera_and_depth_options():
     with pytest.raises(SolveError):
         check_mag_limit("hipparcos", 40)
     assert check_mag_limit("hipparcos", "auto") is None
+
+
+def test_preset_depth_is_taken_for_a_preset_camera(tmp_path):
+    """``--mag-limit auto`` takes a preset's measured depth for a frame of its size and FOV (within 2 %),
+    and the density rule for any other camera."""
+    import json
+
+    doc = {"cameras": {"cam_a": {"width_px": 1024, "height_px": 768, "fov_deg": 11.4, "mag_limit": 6.75}}}
+    path = tmp_path / "rec.json"
+    path.write_text(json.dumps(doc))
+    assert recommended_mag_limit(Camera(11.4, 1024, 768), path) == (6.75, "cam_a")
+    assert recommended_mag_limit(Camera(11.6, 1024, 768), path) == (6.75, "cam_a")  # 1.75 % off
+    assert recommended_mag_limit(Camera(11.7, 1024, 768), path) is None
+    assert recommended_mag_limit(Camera(11.4, 1024, 1024), path) is None
+    assert recommended_mag_limit(Camera(11.4, 1024, 768), tmp_path / "missing.json") is None
+    # the committed file: every preset it names is a camera of conf/camera/, and is found again
+    from mvdt_jax.camera_sim import camera_presets, load_camera_preset
+    from mvdt_jax.solve import RECOMMENDED_DEPTH_FILE
+
+    if RECOMMENDED_DEPTH_FILE.is_file():
+        for name, r in json.loads(RECOMMENDED_DEPTH_FILE.read_text())["cameras"].items():
+            assert name in camera_presets()
+            pre = load_camera_preset(name)
+            cam = Camera(pre.fov_deg, pre.width_px, pre.height_px)
+            assert (r["width_px"], r["height_px"], r["fov_deg"]) == (pre.width_px, pre.height_px, pre.fov_deg)
+            assert choose_mag_limit(10, cam) == (r["mag_limit"], f"preset {name}")
+    odd = Camera(9.3, 800, 600)
+    assert choose_mag_limit(30, odd) == (auto_mag_limit(30, odd), "auto")
 
 
 def test_coincidence_probability():
