@@ -139,7 +139,7 @@ def test_preset_recommendation_is_the_best_depth_at_the_preset_limit():
     rows = [dict(camera_key="esa_tetra3", label="MVDT-SI improved", detect_limit=limit, catalog_mag_limit=d,
                  map_success=ms, map_success_lo=ms - 0.02, wrong_id_rate=0.0, n_maps=1000, git_commit="x")
             for d, ms in ((6.5, 0.7), (7.0, 0.9), (7.5, 0.9), (8.0, 0.85))]
-    rows.append(dict(rows[0], detect_limit=limit + 0.5, catalog_mag_limit=6.0, map_success=1.0))  # other limit
+    rows.append(dict(rows[0], detect_limit=limit + 0.5, catalog_mag_limit=6.0, map_success=1.0))  # elsewhere
     rows.append(dict(rows[0], label="Pyramid †", catalog_mag_limit=6.0, map_success=1.0))  # other algorithm
     rec = camera_report.preset_recommendations(pd.DataFrame(rows))
     assert set(rec) == {"esa_tetra3"}
