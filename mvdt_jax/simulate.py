@@ -13,7 +13,8 @@ Protocols (SPEC "Simulation protocols"):
   ``"physical"``, SPEC "Parity"), not its mirror image; the frame spans ``[0, W) x [0, H)`` with the
   optical axis at ``(W/2, H/2)`` (pass that as ``optical_centre``); Gaussian centroid noise
   ``noise_px``; stars closer than ``merge_px`` merged into the brighter (flux-weighted centroid, the
-  brighter id); ``phi`` missing stars; ``sigma`` false stars uniform in the frame.
+  brighter id; chains followed, so a star's flux always ends in a kept blob); ``phi`` missing stars;
+  ``sigma`` false stars uniform in the frame.
 - ``camera`` (camera-realistic, :mod:`mvdt_jax.camera_sim`): a deep SKY catalog seen through a
   :class:`~mvdt_jax.camera_sim.CameraModel` (soft detection limit, magnitude and colour scatter, flux-
   dependent centroid noise, radial distortion, false detections as a rate, chained merging, the
@@ -26,6 +27,7 @@ Every map is padded to ``n_max`` points, valid points first in random order; a m
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import NamedTuple
 
@@ -124,6 +126,28 @@ def _tangent_basis_jnp(b):
     return e1, jnp.cross(b, e1)
 
 
+def merge_into_brighter(pos, mag, ok, merge_px: float):
+    """Blends of a frame's stars, brightest first: ``pos [C, 2]`` px, ``mag [C]`` (ascending: slot order is
+    brightness order), ``ok [C]``. A star with a brighter star within ``merge_px`` is absorbed by the first
+    such, and chains are followed to their end (C within ``merge_px`` of B and B of A: C's flux goes to
+    A's blob, since B is absorbed too). Returns the blobs' flux-weighted centroids ``[C, 2]`` (in the
+    slot of the blob's brightest star) and which slots hold a blob ``[C]``."""
+    n = pos.shape[0]
+    d2 = jnp.sum((pos[:, None] - pos[None]) ** 2, axis=-1)
+    slot = jnp.arange(n)
+    brighter_close = (d2 < merge_px**2) & ok[:, None] & ok[None, :] & (slot[None, :] < slot[:, None])
+    absorbed = jnp.any(brighter_close, axis=1)
+    parent = jnp.where(absorbed, jnp.argmax(brighter_close, axis=1), slot)
+    # pointer jumping: parents point to lower slots only, so ceil(log2 n) rounds reach every root
+    for _ in range(max(1, math.ceil(math.log2(max(n, 2))))):
+        parent = parent[parent]
+    flux = jnp.where(ok, 10.0 ** (-0.4 * mag), 0.0)
+    member = (parent[None, :] == slot[:, None]) & ok[None, :]  # [blob, star]
+    w = jnp.where(member, flux[None, :], 0.0)
+    merged = (w @ pos) / jnp.maximum(w.sum(axis=1), 1e-30)[:, None]
+    return merged, ok & ~absorbed
+
+
 def _sensor_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: int, n_cand: int,
                 width_px: int, height_px: int, noise_px: float, merge_px: float):
     key_bore, key_roll, key_noise, key_drop, key_false, key_order = jax.random.split(key, 6)
@@ -150,17 +174,7 @@ def _sensor_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: i
     pos = jnp.stack([x[ci], up[ci]], axis=-1)
     mag = db.magnitudes[ci]
 
-    # merge: a star with a brighter star (lower slot) within merge_px is absorbed by the first such
-    d2 = jnp.sum((pos[:, None] - pos[None]) ** 2, axis=-1)
-    slot = jnp.arange(n_cand)
-    brighter_close = (d2 < merge_px**2) & cok[:, None] & cok[None, :] & (slot[None, :] < slot[:, None])
-    absorbed = jnp.any(brighter_close, axis=1)
-    parent = jnp.where(absorbed, jnp.argmax(brighter_close, axis=1), slot)
-    flux = jnp.where(cok, 10.0 ** (-0.4 * mag), 0.0)
-    member = (parent[None, :] == slot[:, None]) & cok[None, :]  # [survivor, star]
-    w = jnp.where(member, flux[None, :], 0.0)
-    merged = (w @ pos) / jnp.maximum(w.sum(axis=1), 1e-30)[:, None]
-    keep = cok & ~absorbed
+    merged, keep = merge_into_brighter(pos, mag, cok, merge_px)
     merged = merged + noise_px * jax.random.normal(key_noise, merged.shape)
     keep = _drop(key_drop, keep, phi)
     truth = jnp.where(keep, db.ids[ci], -1)

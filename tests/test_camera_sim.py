@@ -255,6 +255,21 @@ def test_merge_chains_and_adds_flux():
     assert not bool(merge_fn(crowd, flux, det, np.float32(merge), window=5)[-1])
 
 
+def test_sensor_merge_follows_chains():
+    """The sensor protocol's merge: a chain A-B-C (C within merge_px of B only) is one blob at A's slot
+    holding all three fluxes; before, C went to B's blob, which B's own absorption dropped."""
+    from mvdt_jax.simulate import merge_into_brighter
+
+    pos = np.array([[10.0, 10], [11.5, 10], [13.0, 10], [50, 50], [50.5, 51], [80, 20]], np.float32)
+    mag = np.array([1.0, 2.0, 2.5, 3.0, 3.5, 4.0], np.float32)  # brightest first, as the slots are
+    ok = np.array([True, True, True, True, True, False])
+    merged, keep = (np.asarray(a) for a in jax.jit(merge_into_brighter, static_argnums=3)(pos, mag, ok, 2.0))
+    np.testing.assert_array_equal(keep, [True, False, False, True, False, False])
+    w = 10 ** (-0.4 * mag)
+    np.testing.assert_allclose(merged[0], (w[:3, None] * pos[:3]).sum(0) / w[:3].sum(), rtol=1e-5)
+    np.testing.assert_allclose(merged[3], (w[3:5, None] * pos[3:5]).sum(0) / w[3:5].sum(), rtol=1e-5)
+
+
 def test_merge_matches_connected_components():
     """Crowded random points: the same components as scipy's, under the brute-force adjacency."""
     from scipy.sparse.csgraph import connected_components
