@@ -13,14 +13,11 @@ correct and wrong labels of each file, and totals. Nothing here is timed.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax wins over the checkout
-    sys.path.append(str(ROOT))
 
 FOVS = (12.0, 16.0)
 PROTOCOLS = ("sensor", "paper")

@@ -53,8 +53,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax (a pinned snapshot) still wins
-    sys.path.append(str(ROOT))
 
 PAPER_TIME_S = {(12.0, 10): 0.102, (12.0, None): 0.285, (16.0, 10): 0.112, (16.0, None): 0.483}
 PAPER_DB_BYTES = 0.44e6  # "0.44 MB" (read as 10^6 bytes; 0.44 MiB would be 461,373 bytes)

@@ -28,17 +28,15 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
+
+import mvdt_jax as mj
+from experiments.records import environment
+from mvdt_jax.attitude import project_catalog
+from mvdt_jax.image import extract_centroids, read_image
+from mvdt_jax.solve import Camera, Frame, solve_frames
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax still wins over the checkout
-    sys.path.append(str(ROOT))
-
-import numpy as np  # noqa: E402
-
-import mvdt_jax as mj  # noqa: E402
-from experiments.records import environment  # noqa: E402
-from mvdt_jax.attitude import project_catalog  # noqa: E402
-from mvdt_jax.image import extract_centroids, read_image  # noqa: E402
-from mvdt_jax.solve import Camera, Frame, solve_frames  # noqa: E402
 
 SKY_MAG = 9.0
 MATCH_PX = 2.0

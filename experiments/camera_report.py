@@ -8,18 +8,15 @@ Writes ``tables/camera_depth.md`` / ``.csv`` and ``figures/camera_depth_<camera>
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
+from experiments import compare_tables, records
+from experiments.tables import write_text
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax still wins over the checkout
-    sys.path.append(str(ROOT))
-
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from experiments import compare_tables, records  # noqa: E402
-from experiments.tables import write_text  # noqa: E402
 
 TARGET_SUCCESS = 0.99  # the recommended depth: the shallowest with at least this map success at the limit
 

@@ -33,15 +33,13 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from experiments import compare_tables, records
+from experiments.compare_tables import write_outputs  # noqa: F401  (the app's outputs)
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.append(str(ROOT))
-
-import hydra  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
-
-from experiments import compare_tables, records  # noqa: E402
-from experiments.compare_tables import write_outputs  # noqa: E402,F401  (the app's outputs)
 
 CONF_DIR = ROOT / "conf"
 EXPERIMENT = "compare"

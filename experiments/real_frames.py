@@ -38,20 +38,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
+import mvdt_jax as mj
+from experiments.records import _jsonable, environment
+from mvdt_jax import compile_cache
+from mvdt_jax.geometry import radec_to_unit, tangent_basis
+from mvdt_jax.image import extract_centroids, read_image, write_centroids_csv
+from mvdt_jax.io import read_centroid_table
+from mvdt_jax.metrics import wilson_interval
+from mvdt_jax.solve import Camera, Frame, Solver, solve_frames
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax still wins over the checkout
-    sys.path.append(str(ROOT))
-
-import numpy as np  # noqa: E402
-
-import mvdt_jax as mj  # noqa: E402
-from experiments.records import _jsonable, environment  # noqa: E402
-from mvdt_jax import compile_cache  # noqa: E402
-from mvdt_jax.geometry import radec_to_unit, tangent_basis  # noqa: E402
-from mvdt_jax.image import extract_centroids, read_image, write_centroids_csv  # noqa: E402
-from mvdt_jax.io import read_centroid_table  # noqa: E402
-from mvdt_jax.metrics import wilson_interval  # noqa: E402
-from mvdt_jax.solve import Camera, Frame, Solver, solve_frames  # noqa: E402
 
 log = logging.getLogger("real_frames")
 PEERS = ("cedar", "none")

@@ -13,14 +13,12 @@ within 5 % of the database FOV" (the FOV test is applied here after ``identify``
 import sys
 from pathlib import Path
 
+import jax
+import numpy as np
+
+import mvdt_jax as mj
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.append(str(ROOT))
-
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-
-import mvdt_jax as mj  # noqa: E402
 
 
 def main(n_maps: int = 256) -> None:

@@ -26,17 +26,15 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
+import pandas as pd
+
+from experiments import compare_tables, records
+from experiments.tables import atomic_write, markdown_table
+from experiments.tables import write_csv as _write_csv
+from experiments.tables import write_text as _write_text
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax (a pinned snapshot) still wins
-    sys.path.append(str(ROOT))
-
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from experiments import compare_tables, records  # noqa: E402
-from experiments.tables import atomic_write, markdown_table  # noqa: E402
-from experiments.tables import write_csv as _write_csv  # noqa: E402
-from experiments.tables import write_text as _write_text  # noqa: E402
 
 # ----------------------------------------------------------------------------------------------
 # The paper's published numbers (Sun & Zhou 2020, Sensors 20(4):1027; transcribed in SPEC.md).

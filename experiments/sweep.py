@@ -24,14 +24,12 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from experiments import records
+
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # appended: a PYTHONPATH copy of mvdt_jax (a pinned snapshot) still wins
-    sys.path.append(str(ROOT))
-
-import hydra  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
-
-from experiments import records  # noqa: E402
 
 CONF_DIR = ROOT / "conf"
 EXPERIMENT = "sweep"

@@ -380,12 +380,6 @@ def _compare_cfg(overrides):
 
 
 def test_compare_tiny_run_writes_records_tables_and_figure(tmp_path):
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    if str(root) not in sys.path:
-        sys.path.append(str(root))
     from experiments import compare, records
 
     algs = "[pyramid,tetra3rs]" if peer_common.peer_available("tetra3rs") else "[pyramid]"

@@ -5,17 +5,14 @@ wrote well-formed rows and tables.
 """
 
 import math
-import sys
 from pathlib import Path
 
 import pandas as pd
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.append(str(ROOT))
+from experiments import bench
 
-from experiments import bench  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _md_tables(text):

@@ -13,13 +13,11 @@ import pandas as pd
 import pytest
 from hydra import compose, initialize_config_dir
 
+from experiments import records, report, sweep
+
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
 SWEEP = ROOT / "experiments" / "sweep.py"
-if str(ROOT) not in sys.path:
-    sys.path.append(str(ROOT))
-
-from experiments import records, report, sweep  # noqa: E402
 
 TINY = ["fov=12", "n_maps=8", "batch_size=8", "sigma=[0,1]", "phi=[0,2]", "progress=false"]
 

@@ -3,16 +3,13 @@ present): every frame solved, no contradiction with astrometry.net, no false pos
 and its configuration errors are one line."""
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.append(str(ROOT))
+from experiments import real_frames
 
-from experiments import real_frames  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 REAL = ROOT.parent / "shared" / "data" / "real_frames"
 

@@ -5,16 +5,13 @@ import csv
 import importlib.util
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.append(str(ROOT))
+from experiments import real_maps
 
-from experiments import real_maps  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 HAVE_TETRA3RS = importlib.util.find_spec("tetra3rs") is not None
 
