@@ -639,7 +639,10 @@ def _identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, n_devic
     # the batch axis is split over the devices; the database is replicated
     mesh = Mesh(np.array(jax.devices()[:n_devices]), ("maps",))
     spec = PartitionSpec("maps")
-    fn = jax.shard_map(partial(_map_chunks, cfg=cfg), mesh=mesh,
+    def per_device(db, xy, valid, keys, centres, flux):
+        return _map_chunks(db, xy, valid, keys, centres, cfg, flux)
+
+    fn = jax.shard_map(per_device, mesh=mesh,
                        in_specs=(PartitionSpec(), spec, spec, spec, spec, spec), out_specs=spec,
                        check_vma=False)
     return fn(db, xy, valid, keys, centres, flux)

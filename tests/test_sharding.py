@@ -14,6 +14,13 @@ SCRIPT = textwrap.dedent("""
     two = mj.identify(db, maps.xy, maps.valid, lam=6, key=2, devices=2)  # 15 maps: padded to 16
     assert np.array_equal(np.asarray(one.labels), np.asarray(two.labels))
     assert np.array_equal(np.asarray(one.ref_star), np.asarray(two.ref_star))
+    # the per-point flux is split with the maps (reference="brightest")
+    flux = np.random.default_rng(0).uniform(0.1, 1.0, np.shape(maps.valid))
+    kw = dict(lam=4, mode="faithful", reference="brightest", flux=flux)
+    b1 = mj.identify(db, maps.xy, maps.valid, devices=1, **kw)
+    b2 = mj.identify(db, maps.xy, maps.valid, devices=2, **kw)
+    assert np.array_equal(np.asarray(b1.labels), np.asarray(b2.labels))
+    assert np.array_equal(np.asarray(b1.ref_index), np.asarray(b2.ref_index))
     print("OK", (np.asarray(two.labels) >= 0).mean())
 """)
 
