@@ -2,7 +2,9 @@
 ``experiments/report.py`` and ``compare.py`` call :func:`write_outputs`).
 
 ``tables/compare_fov<F>.md``, ``tables/compare.csv`` and ``figures/compare_false_missing.png`` cover the
-paper and sensor protocols. Camera-protocol records are (depth, limit) cells and go to
+paper and sensor protocols. They carry no times: each cell's record has its own wall times, but the cells
+and algorithms ran at different times and machine loads; times measured in one run are in
+``tables/perf.md`` (``experiments/bench.py``). Camera-protocol records are (depth, limit) cells and go to
 ``experiments/camera_report.py``.
 """
 
@@ -65,18 +67,16 @@ def load_compare(results_dir):
     return df.reset_index(drop=True)
 
 
+def _nan(x) -> bool:
+    return x is None or (isinstance(x, float) and math.isnan(x))
+
+
 def _pct(x, d=2):
     return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.{d}f}"
 
 
 def _interval(r, key, d=2):
     return f"{_pct(r[key], d)} [{_pct(r[key + '_lo'], d)}, {_pct(r[key + '_hi'], d)}]"
-
-
-def _t(x):
-    import pandas as pd
-
-    return "—" if x is None or pd.isna(x) else f"{1e3 * x:.3g}"
 
 
 def markdown_fov(df, fov: float) -> str:
@@ -88,9 +88,12 @@ def markdown_fov(df, fov: float) -> str:
         "Every algorithm of a protocol and cell sees the same simulated maps (`experiments/compare.py`). "
         "† = given the true plate scale (paper protocol: each map's scale; sensor: the focal length); "
         "MVDT-SI is not, and the peers get the FOV only. Rates in %, Wilson 95 % interval in brackets "
-        "(points counted as independent). Time: batched wall time per map after compilation; latency: median "
-        "single-map call (peers: the solver's own solve time); ms. Storage: bytes that matching needs "
-        f"(peers: their database file), MB = 10⁶ B. Device: {dev}; commit(s): {commits}.\n"
+        "(points counted as independent). Storage: bytes that matching needs (peers: their database file), "
+        "MB = 10⁶ B. No time or latency column: each cell's record holds its own (`time_per_map_s`, "
+        "`latency_s`), but the cells and algorithms ran at different times and machine loads, so they do not "
+        "compare. Times measured in one run are in `perf.md` (`python experiments/bench.py`: MVDT-SI beside "
+        "the paper's times per map and beside tetra3rs). Nothing is bold. "
+        f"Device: {dev}; commit(s): {commits}.\n"
     )
     for protocol in TABLE_PROTOCOLS:
         p = sub[sub["protocol"] == protocol]
@@ -107,8 +110,6 @@ def markdown_fov(df, fov: float) -> str:
                     _interval(r, "star_accuracy"),
                     _interval(r, "map_success", 1),
                     _interval(r, "wrong_id_rate", 3),
-                    _t(r["time_per_map_s"]),
-                    _t(r.get("latency_s")),
                     f"{r['db_bytes'] / 1e6:.3f}",
                 ]
             )
@@ -119,8 +120,6 @@ def markdown_fov(df, fov: float) -> str:
                 "star accuracy %",
                 "map success %",
                 "wrong-ID %",
-                "time/map ms",
-                "latency ms",
                 "storage MB",
             ],
             rows,
@@ -151,64 +150,133 @@ def markdown_fov(df, fov: float) -> str:
     return text
 
 
+ZOOM_FROM = 95.0  # the zoomed rows of the figures show the points at or above this (%)
+
+
+def zoom_floor(values, start: float = ZOOM_FROM) -> float:
+    """The lower y limit of a zoomed panel: the lowest of ``values`` (%) at or above ``start``, rounded
+    down to a whole percent (at most 99, so that 100 % stays inside); ``start`` when none is."""
+    v = [float(x) for x in values if x is not None and not _nan(x) and float(x) >= start]
+    return float(min(math.floor(min(v)), 99)) if v else float(start)
+
+
+def full_floor(values) -> float:
+    """The lower y limit of a full-range panel: the lowest of ``values`` (%) rounded down to 10."""
+    v = [float(x) for x in values if x is not None and not _nan(x)]
+    return float(min(10 * math.floor(min(v) / 10), 90)) if v else 0.0
+
+
+def dodge(n: int, width: float = 0.6) -> list[float]:
+    """Horizontal offsets for ``n`` series, centred on 0 and ``width`` wide at most (steps of ≤ 0.075), so
+    that markers of series with the same value sit side by side instead of on top of each other."""
+    step = min(0.075, width / max(n - 1, 1))
+    return [(i - (n - 1) / 2) * step for i in range(n)]
+
+
+def gapped(g, xcol: str, cols: list[str], xs) -> object:
+    """``g`` (one series) indexed by the panel's x values ``xs`` (those any series has) from the series'
+    first to its last point, NaN where it has no point, so that a line drawn through it breaks there
+    instead of joining the neighbours."""
+    import pandas as pd
+
+    gx = g[xcol].astype(int)
+    full = pd.Index([int(x) for x in sorted(xs) if gx.min() <= x <= gx.max()], name=xcol)
+    return g.assign(**{xcol: gx}).set_index(xcol)[cols].reindex(full)
+
+
+COLOURS = (  # one per series (12 at most here), with a marker each
+    "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray",
+    "tab:olive", "tab:cyan", "black", "darkgoldenrod",
+)
+MARKERS = "osv^DP*Xph<>"
+
+
 def plot(df, path: Path) -> Path:
+    """Star accuracy against false (σ, φ = 0) and missing (φ, σ = 0) stars: two rows per protocol (all
+    algorithms, y from the data's minimum rounded down to 10; then zoomed on the points at or above 95 %,
+    y from the lowest of them rounded down), one column per FOV and axis. Series are offset sideways a
+    little so that equal values stay visible; a line breaks where a point is missing."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+
     fovs = sorted(df["fov_deg"].unique())
     prots = [p for p in TABLE_PROTOCOLS if p in set(df["protocol"])]
+    ncols = 2 * len(fovs)
     fig, axes = plt.subplots(
-        len(prots), 2 * len(fovs), figsize=(4.2 * 2 * len(fovs), 3.6 * len(prots)), squeeze=False, sharey=True
+        2 * len(prots), ncols, figsize=(4.4 * ncols, 3.3 * 2 * len(prots) + 1.6), squeeze=False,
+        gridspec_kw={"height_ratios": [1, 1.15] * len(prots)},
     )
     labels = sorted(df["label"].unique(), key=_order)
-    colours = {lab: plt.cm.tab10(i % 10) for i, lab in enumerate(labels)}
+    colours = {lab: COLOURS[i % len(COLOURS)] for i, lab in enumerate(labels)}
+    markers = {lab: MARKERS[i % len(MARKERS)] for i, lab in enumerate(labels)}
+    cols = ["acc", "lo", "hi"]
+    d = df.assign(
+        acc=100 * df["star_accuracy"], lo=100 * df["star_accuracy_lo"], hi=100 * df["star_accuracy_hi"]
+    )
+    half = 0.0
     for i, protocol in enumerate(prots):
+        prot = d[(d["protocol"] == protocol) & ((d["sigma"] == 0) | (d["phi"] == 0))]
+        lo_full = full_floor(prot["lo"])
+        here = [lab for lab in labels if lab in set(prot["label"])]
+        offset = dict(zip(here, dodge(len(here)), strict=True))
+        half = max([half] + [abs(v) for v in offset.values()])
         for j, fov in enumerate(fovs):
             for k, (xcol, other, name) in enumerate(
                 (("sigma", "phi", "false stars σ (φ = 0)"), ("phi", "sigma", "missing stars φ (σ = 0)"))
             ):
-                ax = axes[i, 2 * j + k]
-                sub = df[(df["protocol"] == protocol) & (df["fov_deg"] == fov) & (df[other] == 0)]
-                for lab in labels:
-                    g = sub[sub["label"] == lab].sort_values(xcol)
-                    if len(g) < 2:
-                        continue
-                    c = colours[lab]
-                    ax.fill_between(
-                        g[xcol],
-                        100 * g["star_accuracy_lo"],
-                        100 * g["star_accuracy_hi"],
-                        color=c,
-                        alpha=0.2,
-                        linewidth=0,
-                    )
-                    ax.plot(g[xcol], 100 * g["star_accuracy"], "o-", color=c, label=lab, markersize=3.5)
-                ax.set_title(f"{protocol}, {fov:g}°: {name.split(' (')[0]}", fontsize=9)
-                ax.set_xlabel(name, fontsize=8)
-                ax.grid(alpha=0.3)
-                ax.set_xticks(sorted(set(int(x) for x in sub[xcol])) or [0])
-                ax.set_ylim(30, 101)
-                if 2 * j + k == 0:
-                    ax.set_ylabel("star accuracy %")
+                sub = prot[(prot["fov_deg"] == fov) & (prot[other] == 0)]
+                zlo = zoom_floor(sub["acc"])
+                xs = sorted(set(int(x) for x in sub[xcol])) or [0]
+                for row in range(2):
+                    ax = axes[2 * i + row, 2 * j + k]
+                    for lab in here:
+                        g = sub[sub["label"] == lab]
+                        if len(g) < 2:
+                            continue
+                        g = gapped(g, xcol, cols, xs)
+                        x = g.index.to_numpy() + offset[lab]
+                        c = colours[lab]
+                        ax.fill_between(x, g["lo"], g["hi"], color=c, alpha=0.15, linewidth=0)
+                        ax.plot(x, g["acc"], "--" if "random order" in lab else "-", marker=markers[lab],
+                                color=c, label=lab, markersize=4.5, linewidth=1.2)
+                    ax.grid(alpha=0.3)
+                    ax.set_xticks(xs)
+                    ax.set_xlim(min(xs) - 0.5, max(xs) + 0.5)
+                    ax.tick_params(labelsize=8)
+                    if row == 0:
+                        ax.set_ylim(lo_full, 101)
+                        ax.axhspan(zlo, 101, color="0.85", alpha=0.5, zorder=0, linewidth=0)
+                        ax.set_title(f"{protocol} protocol, {fov:g}°: {name.split(' (')[0]}", fontsize=9)
+                    else:
+                        ax.set_ylim(zlo, 100 + 0.04 * (100 - zlo))
+                        ax.set_title(f"zoom: {zlo:g}–100 % (shaded above)", fontsize=8)
+                        ax.set_xlabel(name, fontsize=8)
+                    if 2 * j + k == 0:
+                        ax.set_ylabel(f"{protocol}: star accuracy %" + (" (zoom)" if row else ""), fontsize=8)
     handles, names = [], []
     for ax in axes.flat:
         for h, nm in zip(*ax.get_legend_handles_labels(), strict=True):
             if nm not in names:
                 handles.append(h)
                 names.append(nm)
-    fig.legend(handles, names, loc="lower center", ncol=min(5, len(names)), fontsize=8, frameon=False)
+    order = sorted(range(len(names)), key=lambda t: _order(names[t]))
+    handles, names = [handles[t] for t in order], [names[t] for t in order]
+    ncol = 4
+    fig.legend(handles, names, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
     n = ", ".join(str(int(v)) for v in sorted(df["n_maps"].unique()))
     fig.suptitle(
-        f"Star accuracy against false and missing stars, every algorithm\n({n} maps per point; "
-        "bands: Wilson 95 %; † = given the true plate scale)",
+        f"Star accuracy against false and missing stars, every algorithm ({n} maps per point; bands: Wilson "
+        f"95 %; † = given the true plate scale)\nseries offset sideways by up to ±{half:.2f} so that equal "
+        "values stay visible; a line breaks where a point is missing; peers: sensor protocol only",
         fontsize=10,
     )
-    rows = math.ceil(len(names) / 5)
-    fig.tight_layout(rect=(0, 0.03 + 0.035 * rows, 1, 0.93))
+    rows = math.ceil(len(names) / ncol)
+    fig.tight_layout(rect=(0, (0.3 + 0.22 * rows) / fig.get_figheight(), 1, 1 - 0.6 / fig.get_figheight()))
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 
@@ -236,9 +304,6 @@ CSV_COLUMNS = [
     "wrong_id_rate_lo",
     "wrong_id_rate_hi",
     "n_identified",
-    "time_per_map_s",
-    "latency_s",
-    "compile_s",
     "db_bytes",
     "device",
     "git_commit",

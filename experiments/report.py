@@ -7,15 +7,23 @@ Reads every record under ``<results_dir>/records/`` (sweep, compare, ...), keeps
 scale given) and writes, for the paper protocol:
 
 - ``tables/table1_fov12.{md,csv}``, ``tables/table2_fov16.{md,csv}``: the ideal case (sigma = phi = 0),
-  accuracy, time per map and storage per algorithm, the paper's Tables 1 and 2 beside ours;
+  accuracy and storage per algorithm (no configuration variants: those are in ``ablation.md``), the
+  paper's Tables 1 and 2 beside ours;
 - ``tables/table3_sigma_phi.{md,csv}``: the sigma x phi in {0,1,2}^2 grid at 12 and 16 deg, ours beside
   the paper's Table 3 (lambda = N);
 - ``tables/fig9_fov<F>.{md,csv}`` and ``figures/fig9_fov<F>.png``: accuracy against 0..5 false stars
   (phi = 0) and 0..5 missing stars (sigma = 0), one line per algorithm with Wilson 95 % bands, for
-  every FOV with at least two points on a curve (the paper's Fig. 9 is at 16 deg);
+  every FOV with at least two points on a curve (the paper's Fig. 9 is at 16 deg), variants left out;
 - when ``records/compare`` exists, the comparison's ``tables/compare_*`` and
   ``figures/compare_false_missing.png`` (:func:`experiments.compare_tables.write_outputs`); its baselines
   (given the true plate scale, so labelled "(scale given)") join Tables 1-2 and Fig. 9.
+
+No table here has a time column: its rows come from records taken in different runs, under different
+machine loads and library commits, so their times do not compare. Times measured in one run are in
+``tables/perf.md`` (``python experiments/bench.py``: MVDT-SI beside the paper's times and tetra3rs);
+each record still holds its own wall times.
+Bold marks, in a cell or row, the better of our number and the paper's (both where they are equal to
+the digits shown); where the paper gives no number nothing is bold.
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import numpy as np
 import pandas as pd
 
 from experiments import compare_tables, records
+from experiments.compare_tables import dodge, full_floor, gapped, zoom_floor
 from experiments.tables import atomic_write, markdown_table
 from experiments.tables import write_csv as _write_csv
 from experiments.tables import write_text as _write_text
@@ -65,7 +74,13 @@ COLUMNS = CELL + [
 ]
 TABLE3_COLUMNS = ["algorithm", "mode", "lambda", "fov_deg", "sigma", "phi", "n_maps", "n_points",
                   "star_accuracy_pct", "star_accuracy_lo_pct", "star_accuracy_hi_pct",
-                  "paper_star_accuracy_pct", "map_success_pct", "wrong_id_rate_pct", "time_per_map_s"]
+                  "paper_star_accuracy_pct", "map_success_pct", "wrong_id_rate_pct"]
+TIMING_NOTE = ("No time column: the rows come from records taken in different runs, under different "
+               "machine loads and commits, so their times do not compare. Times measured in one run are "
+               "in `perf.md` (`python experiments/bench.py`: MVDT-SI beside the paper's times per map and "
+               "beside tetra3rs); each record keeps its own wall times (`time_per_map_s`).")
+BOLD_NOTE = ("Bold: the higher of our star accuracy and the paper's (both when equal to two decimals); "
+             "nothing is bold where the paper gives no number.")
 FIG9_MAX = 5
 MB = 1e6
 
@@ -173,7 +188,8 @@ def table_clean(df: pd.DataFrame, fov_deg: float) -> pd.DataFrame:
     """The ideal case (sigma = phi = 0, paper protocol) at ``fov_deg``: our rows and the paper's."""
     paper = PAPER_TABLES_1_2.get(fov_deg, {})
     sub = df if df.empty else df[(df["fov_deg"] == fov_deg) & (df["sigma"] == 0) & (df["phi"] == 0)
-                                 & (df["protocol"] == "paper")]
+                                 & (df["protocol"] == "paper")
+                                 & (df["options"] == "")]  # variants (algorithm.options): ablation.md
     rows = []
     for _, r in sub.iterrows():
         p = paper.get(r["paper_key"])
@@ -187,18 +203,15 @@ def table_clean(df: pd.DataFrame, fov_deg: float) -> pd.DataFrame:
             "paper_star_accuracy_pct": p[0] if p else np.nan,
             "map_success_pct": 100 * r["map_success"] if pd.notna(r["map_success"]) else np.nan,
             "wrong_id_rate_pct": 100 * r["wrong_id_rate"] if pd.notna(r["wrong_id_rate"]) else np.nan,
-            "time_per_map_s": r["time_per_map_s"], "paper_time_per_map_s": p[1] if p else np.nan,
-            "latency_s": r["latency_s"], "compile_s": r["compile_s"],
             "storage_mb": r["db_bytes"] / MB if pd.notna(r["db_bytes"]) else np.nan,
             "paper_storage_mb": p[2] if p else np.nan, "device": r["device"], "git_commit": r["git_commit"],
             "_order": _order_key(r["label"], r["paper_key"], r["mode"]),
         })
     have = {row["paper_row"] for row in rows}
-    for key, (acc, t, mb) in paper.items():  # the paper's rows we have not measured (yet)
+    for key, (acc, _t, mb) in paper.items():  # the paper's rows we have not measured (yet)
         if key not in have:
             rows.append({"algorithm": f"{key} (paper only)", "paper_row": key, "paper_star_accuracy_pct": acc,
-                         "paper_time_per_map_s": t, "paper_storage_mb": mb,
-                         "_order": _order_key(key, key, "zz")})
+                         "paper_storage_mb": mb, "_order": _order_key(key, key, "zz")})
     out = pd.DataFrame(rows)
     if out.empty:
         return out
@@ -207,27 +220,43 @@ def table_clean(df: pd.DataFrame, fov_deg: float) -> pd.DataFrame:
     return out.reset_index(drop=True)
 
 
-def _acc_cell(r) -> str:
-    return (f"**{r['star_accuracy_pct']:.2f}** "
-            f"[{r['star_accuracy_lo_pct']:.2f}, {r['star_accuracy_hi_pct']:.2f}]")
+def _bold(text: str, on: bool) -> str:
+    return f"**{text}**" if on else text
+
+
+def _best(values) -> list[bool]:
+    """For each of ``values`` (NaN = no number), whether it is the highest to two decimals; all False
+    when fewer than two numbers are given (nothing to compare with)."""
+    shown = [None if v is None or pd.isna(v) else float(f"{float(v):.2f}") for v in values]
+    have = [v for v in shown if v is not None]
+    if len(have) < 2:
+        return [False] * len(shown)
+    top = max(have)
+    return [v is not None and v == top for v in shown]
+
+
+def _acc_cell(r, bold: bool = False) -> str:
+    acc = _bold(f"{r['star_accuracy_pct']:.2f}", bold)
+    return f"{acc} [{r['star_accuracy_lo_pct']:.2f}, {r['star_accuracy_hi_pct']:.2f}]"
 
 
 def _markdown_clean(t: pd.DataFrame, fov_deg: float, number: int, prov: str) -> str:
     head = (f"# Table {number}: ideal case (σ = φ = 0), FOV {fov_deg:g}° × {fov_deg:g}°\n\n"
-            f"Ours: paper protocol (SPEC), one record per row; accuracy = star accuracy with its Wilson 95 % "
-            f"interval; time = batched throughput per map after compilation (not the paper's machine); "
-            f"storage = bytes that matching needs, MB = 10⁶ B. Paper: {PAPER_REF}, Table {number}. "
-            f"{prov}.\n\n")
-    header = ["algorithm", "maps", "accuracy % (ours)", "accuracy % (paper)", "time/map s (ours)",
-              "time/map s (paper)", "storage MB (ours)", "storage MB (paper)", "map success %", "wrong-ID %"]
+            f"Ours: paper protocol (SPEC), one record per row; the paper's rows and our faithful and "
+            f"improved rows (configuration variants are in `ablation.md`); accuracy = star accuracy with its "
+            f"Wilson 95 % interval; storage = bytes that matching needs, MB = 10⁶ B. Paper: {PAPER_REF}, "
+            f"Table {number}. {BOLD_NOTE} {TIMING_NOTE} {prov}.\n\n")
+    header = ["algorithm", "maps", "accuracy % (ours)", "accuracy % (paper)", "storage MB (ours)",
+              "storage MB (paper)", "map success %", "wrong-ID %"]
     rows = []
     for _, r in t.iterrows():
         ours = pd.notna(r.get("star_accuracy_pct"))
+        b_ours, b_paper = _best([r.get("star_accuracy_pct"), r.get("paper_star_accuracy_pct")])
         rows.append([
             r["algorithm"], _num(r.get("n_maps"), "{:.0f}"),
-            _acc_cell(r) if ours else "—",
-            _num(r.get("paper_star_accuracy_pct"), "{:.2f}"), _num(r.get("time_per_map_s"), "{:.3g}"),
-            _num(r.get("paper_time_per_map_s"), "{:.3f}"), _num(r.get("storage_mb"), "{:.3f}"),
+            _acc_cell(r, b_ours) if ours else "—",
+            _bold(_num(r.get("paper_star_accuracy_pct"), "{:.2f}"), b_paper),
+            _num(r.get("storage_mb"), "{:.3f}"),
             _num(r.get("paper_storage_mb"), "{:.2f}"), _num(r.get("map_success_pct"), "{:.1f}"),
             _num(r.get("wrong_id_rate_pct"), "{:.3f}"),
         ])
@@ -258,7 +287,6 @@ def table3(df: pd.DataFrame) -> pd.DataFrame:
             "star_accuracy_lo_pct": 100 * r["star_accuracy_lo"],
             "star_accuracy_hi_pct": 100 * r["star_accuracy_hi"], "paper_star_accuracy_pct": paper,
             "map_success_pct": 100 * r["map_success"], "wrong_id_rate_pct": 100 * r["wrong_id_rate"],
-            "time_per_map_s": r["time_per_map_s"],
             "_order": _order_key(r["label"], r["paper_key"], r["mode"]),
         })
     out = pd.DataFrame(rows)
@@ -271,7 +299,7 @@ def table3(df: pd.DataFrame) -> pd.DataFrame:
 def _markdown_table3(t: pd.DataFrame, prov: str) -> str:
     text = (f"# Table 3: star accuracy % with σ false and φ missing stars\n\n"
             f"Ours: paper protocol, Wilson 95 % interval in brackets; the paper's value (MVDT-SI λ=N, "
-            f"{PAPER_REF}, Table 3) in parentheses. {prov}.\n")
+            f"{PAPER_REF}, Table 3) in parentheses. {BOLD_NOTE} {TIMING_NOTE} {prov}.\n")
     if t.empty:
         return text + "\nNo records with false or missing stars yet.\n"
     for label in dict.fromkeys(t["algorithm"]):
@@ -290,9 +318,10 @@ def _markdown_table3(t: pd.DataFrame, prov: str) -> str:
                         cells.append("—")
                         continue
                     c = c.iloc[0]
-                    cell = _acc_cell(c)
+                    b_ours, b_paper = _best([c["star_accuracy_pct"], c["paper_star_accuracy_pct"]])
+                    cell = _acc_cell(c, b_ours)
                     if pd.notna(c["paper_star_accuracy_pct"]):
-                        cell += f" ({c['paper_star_accuracy_pct']:.2f})"
+                        cell += f" ({_bold(_num(c['paper_star_accuracy_pct'], '{:.2f}'), b_paper)})"
                     cells.append(cell)
                 rows.append([f"σ={sigma}"] + cells)
             text += markdown_table(["", "φ=0", "φ=1", "φ=2"], rows)
@@ -304,10 +333,10 @@ def _markdown_table3(t: pd.DataFrame, prov: str) -> str:
 
 def fig9_data(df: pd.DataFrame, fov_deg: float) -> pd.DataFrame:
     """Tidy curve data: one row per (group, axis, x) with x = sigma (phi = 0) or phi (sigma = 0) in 0..5;
-    only curves with at least two points."""
+    only curves with at least two points, and no configuration variants (those are in ablation.md)."""
     if df.empty:
         return pd.DataFrame()
-    sub = df[(df["fov_deg"] == fov_deg) & (df["protocol"] == "paper")]
+    sub = df[(df["fov_deg"] == fov_deg) & (df["protocol"] == "paper") & (df["options"] == "")]
     rows = []
     for axis, xcol, other in (("false_stars", "sigma", "phi"), ("missing_stars", "phi", "sigma")):
         a = sub[(sub[other] == 0) & (sub[xcol] <= FIG9_MAX)]
@@ -368,61 +397,73 @@ def _markdown_fig9(d: pd.DataFrame, fov_deg: float, prov: str) -> str:
 
 
 def plot_fig9(d: pd.DataFrame, fov_deg: float, path: Path) -> Path:
-    """Fig. 9-style PNG: (a) false stars, (b) missing stars; top row 0-100 %, bottom row zoomed."""
+    """Fig. 9-style PNG: (a) false stars, (b) missing stars; top row the whole range, bottom row zoomed on
+    the points at or above 95 %. Series are offset sideways a little so that equal values stay visible,
+    and a curve breaks where it has no point at an x that another curve has."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), sharex=True, gridspec_kw={"height_ratios": [1, 1.3]})
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9), sharex=True, gridspec_kw={"height_ratios": [1, 1.2]})
     labels = list(dict.fromkeys(d["algorithm"]))
     colours = {lab: plt.cm.tab10(i % 10) for i, lab in enumerate(labels)}
-    good = [lab for lab in labels if d[d["algorithm"] == lab]["star_accuracy_pct"].min() >= 90.0]
-    zoom_vals = d[d["algorithm"].isin(good)]
-    zlo = min(zoom_vals["star_accuracy_lo_pct"].min(), zoom_vals["paper_star_accuracy_pct"].min()) \
-        if not zoom_vals.empty else 0.0
-    zlo = 0.0 if not math.isfinite(zlo) else max(90.0, math.floor(zlo * 2 - 0.5) / 2)
+    markers = {lab: "osv^DP*Xph<>"[i % 12] for i, lab in enumerate(labels)}
+    offset = dict(zip(labels, dodge(len(labels)), strict=True))
+    keys = d.drop_duplicates("algorithm").set_index("algorithm")["paper_key"]
+    paper_owner = {k: next(lab for lab in labels if keys[lab] == k) for k in dict.fromkeys(keys)}
+    cols = ["star_accuracy_pct", "star_accuracy_lo_pct", "star_accuracy_hi_pct", "paper_star_accuracy_pct"]
+    lo_full = full_floor(list(d["star_accuracy_lo_pct"]) + list(d["paper_star_accuracy_pct"]))
     n = ", ".join(str(int(v)) for v in sorted(d["n_maps"].unique()))
     for col, (axis, xlabel) in enumerate((("false_stars", "false stars σ (φ = 0)"),
                                           ("missing_stars", "missing stars φ (σ = 0)"))):
         a = d[d["axis"] == axis]
+        zlo = zoom_floor(list(a["star_accuracy_pct"]) + list(a["paper_star_accuracy_pct"]))
+        xs = sorted(set(a["x"].astype(int)))
         for row in range(2):
             ax = axes[row, col]
             for lab in labels:
-                g = a[a["algorithm"] == lab].sort_values("x")
-                if g.empty or (row == 1 and lab not in good):
+                g = a[a["algorithm"] == lab]
+                if g.empty:
                     continue
+                g = gapped(g, "x", cols, xs)
+                x = g.index.to_numpy() + offset[lab]
                 c = colours[lab]
-                ax.fill_between(g["x"], g["star_accuracy_lo_pct"], g["star_accuracy_hi_pct"], color=c,
-                                alpha=0.2, linewidth=0)
-                ax.plot(g["x"], g["star_accuracy_pct"], "o-", color=c, label=lab, markersize=4)
-                p = g[g["paper_star_accuracy_pct"].notna()]
-                if not p.empty:
-                    ax.plot(p["x"], p["paper_star_accuracy_pct"], "D", mfc="none", color=c, markersize=7)
+                ax.fill_between(x, g["star_accuracy_lo_pct"], g["star_accuracy_hi_pct"], color=c, alpha=0.15,
+                                linewidth=0)
+                ax.plot(x, g["star_accuracy_pct"], "-", marker=markers[lab], color=c, label=lab, markersize=5,
+                        linewidth=1.3)
+                if paper_owner[keys[lab]] == lab:  # the paper's value once per paper row (λ=N: faithful's)
+                    ax.plot(x, g["paper_star_accuracy_pct"], "D", mfc="none", color=c, markersize=8, mew=1.3)
             ax.set_xticks(range(FIG9_MAX + 1))
-            ax.set_xlim(-0.25, FIG9_MAX + 0.25)
+            ax.set_xlim(-0.5, FIG9_MAX + 0.5)
             ax.grid(alpha=0.3)
             if row == 0:
-                ax.set_ylim(0, 102)
+                ax.set_ylim(lo_full, 101)
                 ax.set_title(f"({'ab'[col]}) {xlabel.split(' (')[0]}")
+                ax.axhspan(zlo, 101, color="0.85", alpha=0.5, zorder=0, linewidth=0)
             else:
-                ax.set_ylim(zlo, 100.1)
+                ax.set_ylim(zlo, 100 + 0.04 * (100 - zlo))
                 ax.set_xlabel(xlabel)
+                ax.set_title(f"zoom: {zlo:g}–100 % (shaded above)", fontsize=9)
             if col == 0:
-                ax.set_ylabel("star accuracy %" + (" (zoom: curves ≥ 90 %)" if row == 1 else ""))
-    handles, names = axes[0, 0].get_legend_handles_labels()
-    h1, n1 = axes[0, 1].get_legend_handles_labels()
-    for h, nm in zip(h1, n1, strict=True):
-        if nm not in names:
-            handles.append(h)
-            names.append(nm)
+                ax.set_ylabel("star accuracy %" + (" (zoom)" if row == 1 else ""))
+    handles, names = [], []
+    for ax in axes.flat:
+        for h, nm in zip(*ax.get_legend_handles_labels(), strict=True):
+            if nm not in names:
+                handles.append(h)
+                names.append(nm)
     handles.append(plt.Line2D([], [], marker="D", mfc="none", color="k", linestyle="none"))
-    names.append(f"paper's value ({PAPER_REF}, Tables 1–3)")
-    fig.legend(handles, names, loc="lower center", ncol=min(4, len(names)), fontsize=9, frameon=False)
-    fig.suptitle(f"Star accuracy vs false / missing stars, FOV {fov_deg:g}° × {fov_deg:g}°, "
-                 f"paper protocol ({n} maps per point; bands: Wilson 95 %)", fontsize=11)
-    fig.tight_layout(rect=(0, 0.07, 1, 0.96))
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
+    names.append(f"paper's value ({PAPER_REF}, Tables 1–3), in its row's colour")
+    ncol = 3
+    fig.legend(handles, names, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
+    half = max(abs(v) for v in offset.values()) if offset else 0.0
+    fig.suptitle(f"Star accuracy vs false / missing stars, FOV {fov_deg:g}° × {fov_deg:g}°, paper protocol\n"
+                 f"({n} maps per point; bands: Wilson 95 %; series offset sideways by up to ±{half:.2f} so "
+                 f"that equal values stay visible; a line breaks where a point is missing)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.035 * math.ceil(len(names) / ncol) + 0.01, 1, 0.95))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
     return path
 
@@ -498,7 +539,9 @@ def _markdown_improved(t: pd.DataFrame, prov: str) -> str:
             "(labelled points whose label is wrong) of the improved mode. The bar (issue 4): improved ≥ the "
             f"paper's number with wrong-ID ≤ {100 * WRONG_BAR:g} %. The paper's number: Table 3 for λ=N; for "
             "λ=10 its Tables 1/2 clean value, and, where it gives none (false or missing stars), Table 3's "
-            f"λ=N value. {prov}.\n")
+            "λ=N value. Bold: the highest of the paper's, the faithful and the improved star accuracy in a "
+            "row (all that are equal to two decimals); a cell that misses the bar says **no**. "
+            f"{TIMING_NOTE} {prov}.\n")
     if t.empty:
         return text + "\nNo improved-mode records yet.\n"
     header = ["σ", "φ", "paper", "faithful", "improved", "Δ vs paper", "map success", "wrong-ID", "bar"]
@@ -507,9 +550,11 @@ def _markdown_improved(t: pd.DataFrame, prov: str) -> str:
         text += f"\n## FOV {fov:g}°, λ={lam} ({n} maps per cell)\n\n"
         rows = []
         for _, r in g.iterrows():
-            acc = f"**{r['improved_pct']:.2f}** [{r['improved_lo_pct']:.2f}, {r['improved_hi_pct']:.2f}]"
-            rows.append([r["sigma"], r["phi"], _num(r["paper_pct"], "{:.2f}"),
-                         _num(r["faithful_pct"], "{:.2f}"), acc,
+            b_paper, b_faith, b_imp = _best([r["paper_pct"], r["faithful_pct"], r["improved_pct"]])
+            acc = (f"{_bold(_num(r['improved_pct'], '{:.2f}'), b_imp)} "
+                   f"[{r['improved_lo_pct']:.2f}, {r['improved_hi_pct']:.2f}]")
+            rows.append([r["sigma"], r["phi"], _bold(_num(r["paper_pct"], "{:.2f}"), b_paper),
+                         _bold(_num(r["faithful_pct"], "{:.2f}"), b_faith), acc,
                          _num(r["improved_pct"] - r["paper_pct"], "{:+.2f}"),
                          f"{r['improved_success_pct']:.1f}", f"{r['improved_wrong_pct']:.3f}",
                          "yes" if r["meets_bar"] else "**no**"])
@@ -541,7 +586,7 @@ def table_ablation(df: pd.DataFrame) -> pd.DataFrame:
     """Improved mode with one switch off (``algorithm.options``) beside the full improved mode, on the
     cells where a switch-off record exists (paper protocol)."""
     cols = ["variant", "options", "fov_deg", "lambda", "sigma", "phi", "n_maps", "star_accuracy_pct",
-            "map_success_pct", "wrong_id_rate_pct", "time_per_map_s"]
+            "map_success_pct", "wrong_id_rate_pct"]
     if df.empty:
         return pd.DataFrame(columns=cols)
     sub = df[(df["protocol"] == "paper") & (df["algorithm"] == "MVDT-SI") & (df["mode"] == "improved")]
@@ -556,8 +601,7 @@ def table_ablation(df: pd.DataFrame) -> pd.DataFrame:
         rows.append({"variant": name, "options": r["options"], "fov_deg": r["fov_deg"], "lambda": r["lambda"],
                      "sigma": r["sigma"], "phi": r["phi"], "n_maps": r["n_maps"],
                      "star_accuracy_pct": 100 * r["star_accuracy"], "map_success_pct": 100 * r["map_success"],
-                     "wrong_id_rate_pct": 100 * r["wrong_id_rate"], "time_per_map_s": r["time_per_map_s"],
-                     "_o": (r["options"] != "", r["options"])})
+                     "wrong_id_rate_pct": 100 * r["wrong_id_rate"], "_o": (r["options"] != "", r["options"])})
     out = pd.DataFrame(rows)
     out["_lam"] = out["lambda"].map(lambda v: 0 if v == "N" else 1)
     out = out.sort_values(["fov_deg", "_lam", "_o", "sigma", "phi"])
@@ -568,14 +612,14 @@ def _markdown_ablation(t: pd.DataFrame, prov: str) -> str:
     text = ("# Improved MVDT-SI: ablation (each switch off in turn)\n\n"
             "Paper protocol, contest catalog; per cell: star accuracy % / map success % / wrong-ID rate %. "
             "Each row turns one switch of the improved mode off (`+algorithm.options.<key>=<value>`); the "
-            f"first row has every switch on. {prov}.\n")
+            f"first row has every switch on. {TIMING_NOTE} {prov}.\n")
     if t.empty:
         return text + "\nNo ablation records yet.\n"
     for (fov, lam), g in t.groupby(["fov_deg", "lambda"], sort=False):
         cells = sorted(set(zip(g["sigma"], g["phi"], strict=True)))
         n = ", ".join(str(int(v)) for v in sorted(g["n_maps"].unique()))
         text += f"\n## FOV {fov:g}°, λ={lam} ({n} maps per cell)\n\n"
-        header = ["variant"] + [f"σ={s}, φ={p}" for s, p in cells] + ["time/map s (σ=φ=0)"]
+        header = ["variant"] + [f"σ={s}, φ={p}" for s, p in cells]
         rows = []
         for variant, v in g.groupby("variant", sort=False):
             row = [variant]
@@ -584,8 +628,6 @@ def _markdown_ablation(t: pd.DataFrame, prov: str) -> str:
                 row.append("—" if c.empty else
                            f"{c.iloc[0]['star_accuracy_pct']:.2f} / {c.iloc[0]['map_success_pct']:.1f} / "
                            f"{c.iloc[0]['wrong_id_rate_pct']:.3f}")
-            c0 = v[(v["sigma"] == 0) & (v["phi"] == 0)]
-            row.append("—" if c0.empty else _num(c0.iloc[0]["time_per_map_s"], "{:.3g}"))
             rows.append(row)
         text += markdown_table(header, rows)
     return text
@@ -594,8 +636,7 @@ def _markdown_ablation(t: pd.DataFrame, prov: str) -> str:
 def table_sensor(df: pd.DataFrame) -> pd.DataFrame:
     """Every sensor-protocol record: map success and wrong-ID rate first."""
     cols = ["algorithm", "fov_deg", "sigma", "phi", "n_maps", "map_success_pct", "map_success_lo_pct",
-            "map_success_hi_pct", "wrong_id_rate_pct", "wrong_id_rate_hi_pct", "star_accuracy_pct",
-            "time_per_map_s"]
+            "map_success_hi_pct", "wrong_id_rate_pct", "wrong_id_rate_hi_pct", "star_accuracy_pct"]
     if df.empty:
         return pd.DataFrame(columns=cols)
     sub = df[df["protocol"] == "sensor"]
@@ -604,7 +645,7 @@ def table_sensor(df: pd.DataFrame) -> pd.DataFrame:
              "map_success_lo_pct": 100 * r["map_success_lo"],
              "map_success_hi_pct": 100 * r["map_success_hi"], "wrong_id_rate_pct": 100 * r["wrong_id_rate"],
              "wrong_id_rate_hi_pct": 100 * r["wrong_id_rate_hi"],
-             "star_accuracy_pct": 100 * r["star_accuracy"], "time_per_map_s": r["time_per_map_s"],
+             "star_accuracy_pct": 100 * r["star_accuracy"],
              "_order": _order_key(r["label"], r["paper_key"], r["mode"])} for _, r in sub.iterrows()]
     out = pd.DataFrame(rows)
     if out.empty:
@@ -619,20 +660,20 @@ def _markdown_sensor(t: pd.DataFrame, prov: str) -> str:
             "centroid noise, stars closer than 2 px merged, σ false stars, φ missing stars; the optical "
             "centre (frame centre) is given, the focal length is not. Map success % with its Wilson 95 % "
             "interval; wrong-ID rate % (upper bound of its interval in brackets); star accuracy %. The bar "
-            "(issue 4): LOST's pyramid identifies 98.5–100 % of such maps with no wrong answers. "
-            f"{prov}.\n")
+            "(issue 4): LOST's pyramid identifies 98.5–100 % of such maps with no wrong answers. Nothing is "
+            f"bold: the paper gives no sensor-protocol numbers. {TIMING_NOTE} {prov}.\n")
     if t.empty:
         return text + "\nNo sensor-protocol records yet.\n"
-    header = ["σ", "φ", "maps", "map success %", "wrong-ID %", "star accuracy %", "time/map s"]
+    header = ["σ", "φ", "maps", "map success %", "wrong-ID %", "star accuracy %"]
     for (alg, fov), g in t.groupby(["algorithm", "fov_deg"], sort=False):
         text += f"\n## {alg}, FOV {fov:g}°\n\n"
         rows = []
         for _, r in g.iterrows():
             lo, hi = r["map_success_lo_pct"], r["map_success_hi_pct"]
-            ok = f"**{r['map_success_pct']:.2f}** [{lo:.2f}, {hi:.2f}]"
+            ok = f"{r['map_success_pct']:.2f} [{lo:.2f}, {hi:.2f}]"
             rows.append([r["sigma"], r["phi"], int(r["n_maps"]), ok,
                          f"{r['wrong_id_rate_pct']:.3f} [≤ {r['wrong_id_rate_hi_pct']:.3f}]",
-                         f"{r['star_accuracy_pct']:.2f}", _num(r["time_per_map_s"], "{:.3g}")])
+                         f"{r['star_accuracy_pct']:.2f}"])
         text += markdown_table(header, rows)
     return text
 

@@ -408,6 +408,15 @@ def test_compare_tiny_run_writes_records_tables_and_figure(tmp_path):
     written = compare.write_outputs(tmp_path)
     md = (tmp_path / "tables" / "compare_fov12.md").read_text()
     assert "Pyramid †" in md and "paper protocol" in md and "sensor protocol" in md
+    # no times: the cells and algorithms ran at different times (issue 15); perf.md has them
+    heads = [ln for ln in md.splitlines() if ln.startswith("| algorithm")]
+    assert heads and not any("time" in h or "latency" in h for h in heads)
+    assert "No time or latency column" in md and "`perf.md`" in md
+    import pandas as pd
+
+    csv = pd.read_csv(tmp_path / "tables" / "compare.csv")
+    assert len(csv) == len(recs) and "star_accuracy" in csv.columns and "timestamp" in csv.columns
+    assert not {"time_per_map_s", "latency_s", "compile_s"} & set(csv.columns)
     assert (tmp_path / "figures" / "compare_false_missing.png").stat().st_size > 1000
     assert len(written) == 3
     again = compare.run_compare(cfg)  # resumed: nothing recomputed

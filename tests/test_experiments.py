@@ -272,7 +272,79 @@ def test_report_picks_up_other_experiments(tmp_path):
     f9 = pd.read_csv(tmp_path / "tables" / "fig9_fov16.csv")
     assert set(f9["axis"]) == {"false_stars", "missing_stars"} and len(f9) == 8
     assert (tmp_path / "figures" / "fig9_fov16.png").stat().st_size > 10_000
-    assert "GMV (scale given)" in (tmp_path / "tables" / "table2_fov16.md").read_text()
+    md = (tmp_path / "tables" / "table2_fov16.md").read_text()
+    # bold: the better of ours (90.00) and the paper's (94.73) in the row, and the rule is stated
+    assert "| GMV (scale given) | 100 | 90.00 [88.00, 92.00] | **94.73** |" in md
+    assert "Bold: the higher of our star accuracy and the paper's" in md
+
+
+def _time_columns(columns) -> list[str]:
+    return [c for c in columns if c != "timestamp" and any(w in c for w in ("time", "latency", "compile"))]
+
+
+def _md_headers(text: str) -> list[str]:
+    """The header line of every markdown table in ``text`` (the line above a ``|---`` line)."""
+    lines = text.splitlines()
+    return [a for a, b in zip(lines, lines[1:], strict=False) if b.startswith("|---")]
+
+
+def test_report_tables_carry_no_time_columns(tmp_path):
+    """Rows of one table come from records of different runs: no table shows their times (issue 15); the
+    header points to perf.md, where times measured in one run are."""
+    folder = tmp_path / "records" / "compare"
+    for x in range(3):
+        records.write_record(folder, f"gmv-false-{x}", _record(sigma=x, fov_deg=12.0))
+        records.write_record(folder, f"gmv-missing-{x}", _record(phi=x, fov_deg=12.0))
+        records.write_record(folder, f"gmv-sensor-{x}", _record(sigma=x, fov_deg=12.0, protocol="sensor"))
+    mv = {"experiment": "sweep", "algorithm": "MVDT-SI", "fov_deg": 12.0, "scale_given": False, "lambda": "N",
+          "mode": "improved"}
+    for s, p in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        records.write_record(tmp_path / "records" / "sweep", f"i{s}{p}", _record(**mv, sigma=s, phi=p))
+        records.write_record(tmp_path / "records" / "sweep", f"a{s}{p}",
+                             _record(**mv, sigma=s, phi=p, options={"refine": False}))
+    report.build_report(tmp_path)
+    tables = tmp_path / "tables"
+    stems = ("table1_fov12", "table3_sigma_phi", "improved_sigma_phi", "ablation", "sensor", "fig9_fov12")
+    for stem in stems:
+        t = pd.read_csv(tables / f"{stem}.csv")
+        assert len(t) > 0, stem
+        assert _time_columns(t.columns) == [], stem
+        md = (tables / f"{stem}.md").read_text()
+        headers = _md_headers(md)
+        assert headers and not any("time" in h or "latency" in h for h in headers), (stem, headers)
+        if not stem.startswith("fig9"):
+            assert "No time column" in md and "`perf.md`" in md, stem
+    f9 = pd.read_csv(tables / "fig9_fov12.csv")  # variants stay out of Fig. 9 (and Tables 1-2)
+    assert "MVDT-SI improved λ=N" in set(f9["algorithm"]) and not f9["algorithm"].str.contains("refine").any()
+    assert not pd.read_csv(tables / "table1_fov12.csv")["algorithm"].str.contains("refine").any()
+    assert (tmp_path / "figures" / "fig9_fov12.png").stat().st_size > 10_000
+
+
+def test_report_bold_rule():
+    """Bold marks the higher of the numbers compared (ties to two decimals both), nothing without a pair."""
+    assert report._best([99.75, 99.75]) == [True, True]
+    assert report._best([99.751, 99.749]) == [True, True]  # equal to the digits shown
+    assert report._best([99.744, 99.746]) == [False, True]
+    assert report._best([88.21, 99.51]) == [False, True]
+    assert report._best([100.0, float("nan")]) == [False, False]  # the paper gives no number
+    assert report._best([99.0, 97.5, 100.0]) == [False, False, True]
+    assert report._bold("1.00", True) == "**1.00**" and report._bold("1.00", False) == "1.00"
+
+
+def test_figure_helpers_gaps_offsets_zoom():
+    from experiments import compare_tables as ct
+
+    g = pd.DataFrame({"x": [0, 1, 2, 4], "y": [1.0, 2.0, 3.0, 5.0]})
+    out = ct.gapped(g, "x", ["y"], range(6))
+    assert list(out.index) == [0, 1, 2, 3, 4]
+    assert out["y"].isna().tolist() == [False, False, False, True, False]
+    assert list(ct.gapped(g, "x", ["y"], [0, 1, 2, 4]).index) == [0, 1, 2, 4]  # no gap where no one has x
+    off = ct.dodge(9)
+    assert len(set(off)) == 9 and abs(sum(off)) < 1e-12 and max(off) - min(off) <= 0.6 + 1e-12
+    assert ct.dodge(1) == [0.0]
+    assert ct.zoom_floor([100.0, 99.96, 96.23, 87.3]) == 96.0
+    assert ct.zoom_floor([100.0, 100.0]) == 99.0 and ct.zoom_floor([50.0]) == 95.0
+    assert ct.full_floor([100.0, 27.14, float("nan")]) == 20.0
 
 
 def test_report_with_no_records(tmp_path):
@@ -307,6 +379,13 @@ def test_report_improved_ablation_sensor_tables(tmp_path):
     assert "camera fit + relabel off" in (tmp_path / "tables" / "ablation.md").read_text()
     t3 = pd.read_csv(tmp_path / "tables" / "table3_sigma_phi.csv")
     assert not t3["algorithm"].str.contains("refine").any()  # variants stay out of Table 3
+    t1 = pd.read_csv(tmp_path / "tables" / "table1_fov12.csv")  # ... and out of Tables 1-2 and Fig. 9
+    assert {"MVDT-SI faithful λ=N", "MVDT-SI improved λ=N"} <= set(t1["algorithm"])
+    assert not t1["algorithm"].str.contains("refine").any()
+    assert "refine" not in (tmp_path / "tables" / "table1_fov12.md").read_text()
+    md1 = (tmp_path / "tables" / "table1_fov12.md").read_text()
+    assert "| MVDT-SI faithful λ=N | 100 | 95.00 [88.00, 92.00] | **99.75** |" in md1  # paper's is higher
+    assert "| MVDT-SI improved λ=N | 100 | **99.90** [88.00, 92.00] | 99.75 |" in md1
 
     sens = pd.read_csv(tmp_path / "tables" / "sensor.csv")
     assert len(sens) == 1 and sens.iloc[0]["map_success_pct"] == pytest.approx(99.0)
