@@ -263,6 +263,12 @@ def _check_frames(frames: Sequence[Frame]) -> list:
     return out
 
 
+def frame_max_rms_arcsec(camera: Camera) -> float:
+    """The improved mode's residual limit for a frame of ``camera`` (:data:`MAX_RMS_PX` at the centre,
+    in arcsec): :func:`solve_frames`'s default ``max_rms_arcsec``."""
+    return MAX_RMS_PX * 3600.0 * math.degrees(math.atan(1.0 / camera.focal_px))
+
+
 def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hipparcos", mag_limit=None,
                  mode: str = "improved", lam: int | None = None, seed: int = 0, capacity: int | None = None,
                  overrides: dict | None = None, database_cache="auto") -> list[FrameSolution]:
@@ -321,7 +327,7 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
     if mode == "improved":
         # the user gave the FOV: a solution must have its plate scale (max_focal_error), and the
         # residual limit is set in pixels (centroids of real frames are often worse than 0.5 px)
-        ov.setdefault("max_rms_arcsec", MAX_RMS_PX * 3600.0 * math.degrees(math.atan(1.0 / focal_px)))
+        ov.setdefault("max_rms_arcsec", frame_max_rms_arcsec(camera))
         ov.setdefault("focal", focal_px)
         for name, value in SPARSE.items():
             if name != "skip_ranks":
@@ -594,3 +600,42 @@ def solve_centroids(point_ids, xy_px, *, fov_deg: float, catalog: str = "contest
     if notes:
         sol.summary["notes"] = notes + sol.summary["notes"]
     return sol
+
+
+def unidentified_reason(summary: dict, best_match: dict | None = None, evidence: Sequence[str] = (),
+                        retry: dict | None = None, retry_note: str = "") -> str:
+    """Why a frame was not identified, as ``"; "``-joined clauses (``""`` when it was identified).
+
+    ``summary``: the frame's :attr:`FrameSolution.summary`; its message comes first. ``best_match``:
+    the identification's best feature match ``{"point_id", "view", "star_id", "score"}`` (from
+    :attr:`FrameSolution.result`: ``ref_index`` -> point id, ``ref_view``, ``ref_star``, ``score``;
+    left out when ``point_id`` is ``None``). ``evidence``: the caller's own clauses (what an independent
+    solver or the caller's checks say about the frame), in order. ``retry``: the same frame solved
+    again in improved mode with identifier overrides ``retry["overrides"]``, a dict with that run's
+    summary keys ``message``, ``identified`` and ``attitude``: what it gives (``retry_note`` right after
+    its message when it identified the frame), its residual RMS and fitted FOV, and whether the
+    default residual limit (:func:`frame_max_rms_arcsec` of ``summary``'s camera) rejects it."""
+    if summary["identified"]:
+        return ""
+    parts = [summary["message"]]
+    if best_match and best_match.get("point_id") is not None:
+        parts.append(f"best feature match {best_match['point_id']} (view {best_match['view']}) -> "
+                     f"{best_match['star_id']} at s = {best_match['score']:.3f}")
+    parts += list(evidence)
+    if retry:
+        ov = ", ".join(f"{k}={v:g}" for k, v in retry["overrides"].items())
+        txt = f"with {ov}: {retry['message']}"
+        if retry["identified"]:
+            txt += retry_note
+        if retry["identified"] and retry["attitude"]:
+            a = retry["attitude"]
+            dev = 100 * (a["fitted_fov_deg"] / summary["fov_deg"] - 1)
+            txt += (f", RMS {a['rms_arcsec']:.1f}″ = {a['rms_px']:.2f} px,"
+                    f" fitted FOV {a['fitted_fov_deg']:.3f}° ({dev:+.1f} %)")
+            camera = Camera(fov_deg=float(summary["fov_deg"]), width_px=int(summary["width_px"]),
+                            height_px=int(summary["height_px"]))
+            lim = frame_max_rms_arcsec(camera)
+            if a["rms_arcsec"] > lim:
+                txt += f"; the default max_rms_arcsec = {lim:g}″ rejects that"
+        parts.append(txt)
+    return "; ".join(parts)
