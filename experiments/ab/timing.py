@@ -1,14 +1,16 @@
 """Interleaved A/B timing of two versions of the library, in one process.
 
-    python experiments/ab_time.py /path/to/old/checkout                  # old against this checkout
-    python experiments/ab_time.py OLD NEW --fov 16 --mode faithful --mode "improved buckets=1"
+    python experiments/ab/timing.py /path/to/old/checkout                # old against this checkout
+    python experiments/ab/timing.py OLD NEW --fov 16 --mode faithful --mode "improved buckets=1"
+    python -m experiments.ab.timing OLD                                  # the same, as a module
 
 Each checkout's ``mvdt_jax`` is copied under a private name (``mvdt_ab0``, ``mvdt_ab1``; the package
-uses relative imports only), both build their database and identify the same 512 sensor-protocol frames
-(1024 px, 0.5 px noise; ``--protocol paper``: paper-protocol maps; padded to the largest frame rounded
-up to 8), compiled first, then timed in
-alternation; the speed ratio is the median of the paired ratios. On a shared machine sequential runs
-moved by 15-30 % here, paired ratios by a few %. Compare labels with ``experiments/ab_labels.py``.
+uses relative imports only; no ``PYTHONPATH`` needed), both build their database and identify the same
+512 sensor-protocol frames (1024 px, 0.5 px noise; ``--protocol paper``: paper-protocol maps; padded to
+the largest frame rounded up to 8), compiled first, then timed in alternation; the speed ratio is the
+median of the paired ratios. On a shared machine sequential runs moved by 15-30 % here, paired ratios
+by a few %. Compare labels with ``experiments/ab/labels.py``. (This module is ``timing``, not ``time``:
+as a script, its folder comes first on ``sys.path`` and would shadow the standard library's ``time``.)
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def load_versions(checkouts):

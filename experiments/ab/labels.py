@@ -1,23 +1,29 @@
 """Label drift between two versions of the library (for performance work: "labels unchanged?").
 
-    python experiments/ab_labels.py run base.npz                      # the library on sys.path
-    PYTHONPATH=/path/to/old/checkout python experiments/ab_labels.py run old.npz
-    python experiments/ab_labels.py compare old.npz base.npz
+    python experiments/ab/labels.py run base.npz                      # this checkout's library
+    PYTHONPATH=/path/to/old/checkout python experiments/ab/labels.py run old.npz
+    python experiments/ab/labels.py compare old.npz base.npz
+    python -m experiments.ab.labels compare old.npz base.npz          # the same, as a module
 
 ``run`` identifies 1024 simulated maps (seed 7, σ = φ = 2) in each of 16 configurations -- FOV 12/16°,
 sensor (1024 px, 0.5 px noise) and paper protocol, faithful and improved, λ = N and 5 (key 3) -- and
-saves labels, truth and fit RMS. ``compare`` prints, per configuration, the maps whose labels differ,
-correct and wrong labels of each file, and totals. Nothing here is timed.
+saves labels, truth and fit RMS, with the path of the ``mvdt_jax`` it used. ``compare`` prints, per
+configuration, the maps whose labels differ, correct and wrong labels of each file, and totals. Nothing
+here is timed.
+
+Which library ``run`` measures is Python's import order: as a script, the ``PYTHONPATH`` checkout comes
+before this (installed) one. ``python -m`` from a checkout's root puts that folder first instead, so an
+old checkout on ``PYTHONPATH`` would be shadowed: ``run`` refuses when ``PYTHONPATH`` names a checkout
+whose ``mvdt_jax`` is not the one imported (use the script form for an old checkout).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
 
 FOVS = (12.0, 16.0)
 PROTOCOLS = ("sensor", "paper")
@@ -25,9 +31,23 @@ MODES = ("faithful", "improved")
 LAMS = (None, 5)
 
 
+def check_library(lib_dir: Path, pythonpath: str | None = None) -> None:
+    """Refuse (``SystemExit``) when ``$PYTHONPATH`` names a folder holding an ``mvdt_jax`` package that
+    is not ``lib_dir``, the one imported (see the module docstring)."""
+    pythonpath = os.environ.get("PYTHONPATH", "") if pythonpath is None else pythonpath
+    for entry in filter(None, pythonpath.split(os.pathsep)):
+        cand = Path(entry).resolve() / "mvdt_jax"
+        if (cand / "__init__.py").is_file():
+            if cand != Path(lib_dir).resolve():
+                raise SystemExit(f"PYTHONPATH names {cand}, but {lib_dir} was imported (python -m from a "
+                                 "checkout's root puts that first): run python experiments/ab/labels.py")
+            return
+
+
 def run(out: Path, n_maps: int = 1024):
     import mvdt_jax as mj
 
+    check_library(Path(mj.__file__).parent)
     saved = {}
     cat = mj.load_catalog()
     for fov in FOVS:
@@ -52,7 +72,7 @@ def run(out: Path, n_maps: int = 1024):
 def compare(a_path: Path, b_path: Path):
     for path in (a_path, b_path):
         if not Path(path).is_file():
-            raise SystemExit(f"{path}: no such file (make it: python experiments/ab_labels.py run {path})")
+            raise SystemExit(f"{path}: no such file (make it: python experiments/ab/labels.py run {path})")
     a, b = np.load(a_path), np.load(b_path)
     names = sorted({k.rsplit(".", 1)[0] for k in a.files if k.endswith(".labels")})
     tot = np.zeros(4, dtype=np.int64)
