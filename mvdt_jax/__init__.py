@@ -16,17 +16,17 @@ from .catalog import Catalog, load_catalog
 from .database import GuideDatabase, build_database
 from .database_cache import load_or_build_database
 from .identify import SVST_SI, Identification, MVDTConfig, identify
-from .metrics import evaluate, map_success, star_accuracy, wilson_interval, wrong_id_rate
+from .metrics import Evaluation, evaluate, map_success, star_accuracy, wilson_interval, wrong_id_rate
 from .simulate import StarMaps, simulate
 from .solve import Camera, Frame, FrameSolution, Solver, solve_frames
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "Camera", "Catalog", "Centroids", "Frame", "FrameSolution", "GuideDatabase", "Identification",
-    "MVDTConfig", "SVST_SI", "Solver", "StarMaps", "build_database", "evaluate", "extract_centroids",
-    "identify", "load_catalog", "load_or_build_database", "map_success", "read_image", "simulate",
-    "solve_frames", "star_accuracy", "tan_wcs_header", "wilson_interval", "write_centroids_csv",
+    "Camera", "Catalog", "Centroids", "Evaluation", "Frame", "FrameSolution", "GuideDatabase",
+    "Identification", "MVDTConfig", "SVST_SI", "Solver", "StarMaps", "build_database", "evaluate",
+    "extract_centroids", "identify", "load_catalog", "load_or_build_database", "map_success", "read_image",
+    "simulate", "solve_frames", "star_accuracy", "tan_wcs_header", "wilson_interval", "write_centroids_csv",
     "wrong_id_rate", "ImageError",
 ]
 
