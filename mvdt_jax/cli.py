@@ -441,20 +441,41 @@ def _mag_limit(text):
         raise argparse.ArgumentTypeError(f"must be a V magnitude or auto, got {text!r}") from None
 
 
+HELP_DESCRIPTION = """\
+MVDT-SI star identification.
+
+  demo       simulate maps, identify them, print accuracy and time
+  identify   identify camera frames (images or centroid lists), fit the camera
+             and report the attitude and per point the catalog id
+
+See docs/CLI.md, and python -m mvdt_jax COMMAND --help for a command's options."""
+
+HELP_EPILOG = """\
+exit status: 0 on success (also when a frame cannot be identified: all ids -1,
+and a message); 2 for a malformed input file, a bad option or an output that
+cannot be written (one "error: ..." line on stderr per problem)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m mvdt_jax", description=__doc__.split("\n\n")[0],
+    # the --help text is plain text: the module docstring (reStructuredText) is not shown
+    p = argparse.ArgumentParser(prog="python -m mvdt_jax", description=HELP_DESCRIPTION, epilog=HELP_EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--version", action="version", version=f"mvdt-jax {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="simulate maps and identify them")
-    d.add_argument("--catalog", default="contest2019", choices=["contest2019", "hipparcos"])
-    d.add_argument("--fov", type=float, default=12.0)
+    d = sub.add_parser("demo", help="simulate maps and identify them",
+                       description="Simulate star maps, identify them (faithful mode) and print the star "
+                                   "accuracy, map success and wrong-ID rate with their 95 % intervals, and "
+                                   "the time per map.")
+    d.add_argument("--catalog", default="contest2019", choices=["contest2019", "hipparcos"],
+                   help="guide catalog (default contest2019)")
+    d.add_argument("--fov", type=float, default=12.0, help="field of view in degrees (default 12)")
     d.add_argument("--lam", default=None, help="reference stars (integer, or N for all)")
-    d.add_argument("--n-maps", type=int, default=200)
-    d.add_argument("--sigma", type=int, default=0)
-    d.add_argument("--phi", type=int, default=0)
-    d.add_argument("--protocol", default="paper", choices=["paper", "sensor"])
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--n-maps", type=int, default=200, help="number of simulated maps (default 200)")
+    d.add_argument("--sigma", type=int, default=0, help="false stars per map (default 0)")
+    d.add_argument("--phi", type=int, default=0, help="missing stars per map (default 0)")
+    d.add_argument("--protocol", default="paper", choices=["paper", "sensor"],
+                   help="map simulation protocol (default paper)")
+    d.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
 
     i = sub.add_parser("identify", help="identify camera frames: images or centroid lists",
                        description="Identify the stars of camera frames (images or centroid lists) and fit "

@@ -1,8 +1,10 @@
 """Centroid file reader/writer and the ``identify`` command line (in-process, plus one subprocess run)."""
 
+import argparse
 import csv
 import io
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -338,6 +340,28 @@ def test_demo_subcommand_is_wired(monkeypatch):
     from mvdt_jax.__main__ import main as module_main
 
     assert module_main is cli.main
+
+
+def _help_texts():
+    """The --help text of the program and of each subcommand, as argparse prints them."""
+    p = cli.build_parser()
+    subs = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+    return {"": p.format_help(), **{name: sp.format_help() for name, sp in subs.choices.items()}}
+
+
+def test_help_is_plain_text():
+    texts = _help_texts()
+    assert set(texts) == {"", "demo", "identify"}
+    for name, text in texts.items():
+        assert "`" not in text, name  # ``literal`` / `role`
+        assert not re.search(r":(func|class|mod|meth|attr|ref):", text), name
+        assert "**" not in text, name
+    assert "demo" in texts[""] and "identify" in texts[""] and "exit status" in texts[""]
+    for name in ("demo", "identify"):  # every option says what it is
+        p = cli.build_parser()
+        subs = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
+        missing = [a.dest for a in subs.choices[name]._actions if not a.help]
+        assert missing == [], (name, missing)
 
 
 def test_compilation_cache_dir(monkeypatch, tmp_path):
