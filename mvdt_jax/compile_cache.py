@@ -1,9 +1,9 @@
 """JAX's persistent compilation cache for the tools (CLI, sweep, comparison, real maps).
 
 Compiling the identifier takes seconds per shape and every process compiles it anew; with the cache on,
-a later run with the same shapes and configuration loads the compiled kernels instead (CLI start-up
-about 2x faster, a repeated sweep's first call 8.7 -> 2.4 s here). The library itself never turns it on:
-it is process-wide JAX state, switched on by the programs' entry points.
+a later run with the same shapes and configuration loads the compiled kernels instead (measured in
+docs/CLI.md and docs/EXPERIMENTS.md). The library itself never turns it on: it is process-wide JAX
+state, switched on by the programs' entry points.
 
 Where: ``$MVDT_JAX_CACHE_DIR``, else ``$XDG_CACHE_HOME/mvdt_jax/xla`` (``~/.cache/mvdt_jax/xla``);
 ``MVDT_JAX_CACHE_DIR=0`` (or empty) turns the default off.

@@ -52,7 +52,7 @@ REFERENCE_RULES = ("random", "centre", "brightest")
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
 # the camera fit frees the optical centre only with this many labelled stars: with fewer (a first fit
 # from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
-# fits by 100s of arcsec and flipped improved mode's accept/reject in ~1 % of maps (docs/ALGORITHM.md §9)
+# fits by 100s of arcsec and flipped improved mode's accept/reject in some maps (docs/ALGORITHM.md §9)
 FIT_CENTRE_MIN_MATCHES = 8
 BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket,
 BUCKET_MIN_MAPS = 128  # or this many maps and a chunk per bucket (improved mode's 64-map chunks: the
@@ -147,7 +147,7 @@ class MVDTConfig:
     box: float = 0.1
     strip: int = 8
     reference: str = "random"
-    chunk: int = 16  # with size buckets the fastest for faithful on this CPU (8: -15 %, 64: -25 %)
+    chunk: int = 16  # maps per vmap: the fastest faithful width with size buckets (docs/ALGORITHM.md §11)
     n_cand: int = 1
     verify_top: int = 0
     one_to_one: bool = False
@@ -164,7 +164,7 @@ class MVDTConfig:
     skip_window: int = 256
     max_focal_error: float = 0.05
     known_centre: bool = False  # set by identify() when an optical centre is given
-    buckets: int = 3  # hypothesis kernels by padded size (size_buckets); each adds ~1 s of compile here
+    buckets: int = 3  # hypothesis kernels by padded size (size_buckets); each is one more to compile
 
     def validate(self):
         if self.lam is not None and (isinstance(self.lam, bool) or not isinstance(self.lam, int | np.integer)
@@ -204,8 +204,9 @@ IMPROVED = dict(reference="centre", n_cand=3, one_to_one=True, refine=True, reje
 """The switches that make ``mode="improved"`` (each can be turned off for an ablation). ``chunk`` and
 ``buckets`` are not switches: ``chunk=64`` is the width the improved results were made with (another
 width can change labels in rare maps: float rounding of the camera fit across vectorisation widths),
-and ``buckets=2`` keeps the compile under 10 s (2 XLA devices, 512 sensor frames at 12°: 8.8 s and
-1,670 maps/s; ``buckets=3`` 10.9 s and 1,740-1,880 maps/s, labels identical)."""
+and ``buckets=2`` because improved mode's hypothesis kernel is the larger to compile: a third bucket
+gives the same labels a little faster but makes the first call markedly longer (measurements:
+docs/ALGORITHM.md §11)."""
 
 SVST_SI = MVDTConfig(lam=1, views=1, triangles=1)
 """The paper's single-view single-triangle baseline: triangle {M0, M1, M2} of one random reference."""
@@ -323,7 +324,7 @@ def _window_search(f, f_ok, table_by_sum, sums, order, edges, window: int, n_can
     pos = jnp.searchsorted(sums, l_f)
     lo = jnp.clip(pos - w // 2, 0, k - w)
     # eq. 6 accumulated one feature row at a time: each term is a [Q, W] slice that XLA fuses with the
-    # sum (a [Q, C, W] slice first materialised the window: 2.5x slower here)
+    # sum, where a [Q, C, W] slice would materialise the whole window first (docs/ALGORITHM.md §11)
     d = jnp.zeros((f.shape[0], w), f.dtype)
     for c in range(table_by_sum.shape[0]):
         h_c = jax.vmap(lambda start, row=table_by_sum[c]: jax.lax.dynamic_slice_in_dim(row, start, w))(lo)
@@ -544,10 +545,9 @@ def hypothesis_sub_chunk(s: int, chunk: int) -> int:
     """Maps vectorised at once by the hypothesis kernel of a size bucket at padding ``s``: ``chunk`` up
     to ``SUB_CHUNK_FROM`` points, then the largest power of two <= ``SUB_CHUNK_AREA / s**2`` that divides
     ``chunk`` (at least 1). The kernel's intermediates grow as ``s**2`` per map (``2s`` hypotheses, each
-    verified against ``s`` points); past the cache fewer maps at once run faster. On this CPU, 12 deg,
-    s = 64: 680 instead of 900 us per map with 4-8 maps at once instead of 16 (faithful), 650 instead of
-    1,240 with 8 instead of 64 (improved). The A/B measurements behind the area are in docs/ALGORITHM.md
-    §11; labels are identical (experiments/ab_labels.py).
+    verified against ``s`` points); once they outgrow the cache, fewer maps at once run faster. The
+    A/B measurements behind the area are in docs/ALGORITHM.md §11; labels are identical
+    (experiments/ab/labels.py).
     """
     if s <= SUB_CHUNK_FROM:
         return chunk
@@ -613,8 +613,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, flux=None):
     def one_chunk(a):
         need = jnp.max(jnp.sum(a[1], axis=1))
         hyp = jax.lax.switch(jnp.searchsorted(size_arr, need), [branch(s) for s in sizes], a)
-        # the camera fit (the largest kernel to compile: ~1.7 s here) once, at the full padding; in a
-        # bucket it ran ~25 % faster in improved mode but added ~1.5 s of compile per bucket
+        # the camera fit once, at the full padding: it is the largest kernel to compile, and a copy per
+        # bucket ran faster but added its compile time to every bucket (docs/ALGORITHM.md §11)
         return finish(a[0], a[1], a[3], hyp)
 
     res = jax.lax.map(one_chunk, args)
@@ -850,8 +850,8 @@ def choose_parity(physical: Identification, mirrored: Identification) -> Identif
     return jax.tree_util.tree_map(pick, physical, mirrored)
 
 
-# padding and trimming as one small compiled program each (eagerly, each of the 3 + 18 array operations
-# compiled for every new batch size: 0.5-0.7 s of a first call here)
+# padding and trimming as one small compiled program each: done eagerly, each of their 3 + 18 array
+# operations would be compiled anew for every new batch size (docs/ALGORITHM.md §11)
 @partial(jax.jit, static_argnames=("pad",))
 def _pad_batch(xy, valid, keys, pad: int):
     """``pad`` empty maps appended: ``xy [B, N, 2]``, ``valid [B, N]``, ``keys [B, ...]`` (the first
