@@ -486,8 +486,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--catalog", default=None, choices=["contest2019", "hipparcos"],
                    help="guide catalog (default: hipparcos; contest2019 for the bundled contest maps)")
     i.add_argument("--mag-limit", type=_mag_limit, default="auto",
-                   help="catalog depth, V (hipparcos only; default auto: the depth whose star density "
-                        "matches the frames' number of points)")
+                   help="catalog depth, V (hipparcos only; default auto: for a camera preset's frame size "
+                        "and FOV the depth measured best for it, else the depth whose star density matches "
+                        "the frames' number of points)")
     i.add_argument("--fov", type=float, required=True, help="horizontal field of view in degrees (across "
                                                               "the frame width)")
     i.add_argument("--width-px", type=int, default=None, help="frame width in pixels (default: the image's, "
