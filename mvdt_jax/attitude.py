@@ -47,6 +47,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .geometry import tangent_basis
+
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 N_ITER = 6  # iterations: a fixed centre converges in 2-3, a fitted one in 4-6 (noise free)
 N_WAHBA = 2  # the first iterations re-solve the rotation by Wahba (SVD) before their Gauss-Newton step
@@ -106,18 +108,6 @@ def _safe_div(a, b):
 def _normalise(v, axis=-1):
     n = jnp.linalg.norm(v, axis=axis, keepdims=True)
     return _safe_div(v, n), n[..., 0]
-
-
-def tangent_basis_jnp(c):
-    """East/north basis ``(e1, e2)`` ``[3]`` at unit vector ``c [3]`` (+x fallback at the poles), as
-    :func:`mvdt_jax.geometry.tangent_basis`."""
-    z = jnp.array([0.0, 0.0, 1.0], c.dtype)
-    e1 = jnp.cross(z, c)
-    n = jnp.linalg.norm(e1)
-    e1 = jnp.where(n > 1e-6, _safe_div(e1, n), jnp.array([1.0, 0.0, 0.0], c.dtype))
-    e1 = e1 - jnp.dot(e1, c) * c
-    e1, _ = _normalise(e1)
-    return e1, jnp.cross(c, e1)
 
 
 def wahba_svd(v, r, w):
@@ -307,7 +297,7 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
     # 1. similarity on the tangent plane of the matched stars' mean direction
     mean_v, mean_norm = _normalise(jnp.sum(w[:, None] * vn, 0))
     mean_v = jnp.where(mean_norm > 0, mean_v, jnp.array([0.0, 0.0, 1.0], dt))
-    e1, e2 = tangent_basis_jnp(mean_v)
+    e1, e2 = tangent_basis(mean_v, jnp, zero_guard=True)
     z = vn @ mean_v
     front0 = z > 1e-3
     zs = jnp.where(front0, z, 1.0)
@@ -351,7 +341,7 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
     rms = jnp.sqrt(_safe_div(jnp.sum(w * resid**2), jnp.sum(w)))
     bore = rot[:, 2]
     ra, dec = _radec_deg(bore)
-    be1, be2 = tangent_basis_jnp(bore)
+    be1, be2 = tangent_basis(bore, jnp, zero_guard=True)
     roll = jnp.mod(jnp.degrees(jnp.arctan2(rot[:, 0] @ be2, rot[:, 0] @ be1)), 360.0)
     quat = matrix_to_quaternion(rot)
     plate = _safe_div(1.0, focal)

@@ -45,8 +45,8 @@ import numpy as np
 from .catalog import Catalog
 from .database import GuideDatabase, field_lists
 from .database_cache import catalog_digest
-from .geometry import sky_cell_jnp
-from .simulate import StarMaps, _as_key, _check_count, _tangent_basis_jnp
+from .geometry import sky_cell_jnp, tangent_basis
+from .simulate import StarMaps, _as_key, _check_count
 
 CAMERA_DIR = Path(__file__).resolve().parents[1] / "conf" / "camera"
 REFERENCE_BV = 0.6  # the colour at which the instrumental magnitude equals V (and for stars without B-V)
@@ -333,7 +333,7 @@ def _camera_one(key, prm, sky, *, cells: int, n_cand: int, n_false_slots: int, n
     b = draw.normal((3,))
     b = b / jnp.linalg.norm(b)
     roll = 2.0 * jnp.pi * draw.uniform(())
-    e1, e2 = _tangent_basis_jnp(b)
+    e1, e2 = tangent_basis(b, jnp)
     cr, sr = jnp.cos(roll), jnp.sin(roll)
     ex, ey = cr * e1 + sr * e2, -sr * e1 + cr * e2
     w_px, h_px = prm["w"], prm["h"]

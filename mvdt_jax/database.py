@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .catalog import Catalog
-from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle_np_batch
+from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle
 from .geometry import fov_radius_tan, sky_cell_centres, standardise, tangent_basis
 
 # Edge-length sums of invalid features sort last: finite so that differences never give inf - inf.
@@ -397,7 +397,7 @@ def _standardise_block(rows, idx, xy, n, mags, top, nbr_table, nbr_index, featur
     c1_dist[rows] = c1
     ok = c1 > MIN_EDGE_RAD
     fr = np.nonzero((n >= 4) & ok)[0]
-    f = _double_triangle_rows(std[fr, 0], std[fr, 1], std[fr, 2], std[fr, 3])
+    f = double_triangle(std[fr, 0], std[fr, 1], std[fr, 2], std[fr, 3], np)
     features[rows[fr]] = f
     feature_valid[rows[fr]] = np.all(np.isfinite(f), axis=1)
     near_live = live[:, :top] & ok[:, None]
@@ -430,7 +430,7 @@ def _skip_table(near, near_ok, patterns):
     aux = np.empty((s * k, 2), dtype=np.float32)
     for p, (a, b, c) in enumerate(patterns):
         pa, pb, pc = near[:, a], near[:, b], near[:, c]
-        f = double_triangle_np_batch(np.zeros_like(pa), pa, pb, pc)
+        f = double_triangle(np.zeros_like(pa), pa, pb, pc, np, reduce_dot=True)
         ok = near_ok[:, c] & (np.hypot(pa[:, 0], pa[:, 1]) > MIN_EDGE_RAD)
         ok &= np.all(np.isfinite(f), axis=-1)
         f = np.where(ok[:, None], f, 0.0)
@@ -445,30 +445,6 @@ def _skip_table(near, near_ok, patterns):
 def _device(a: np.ndarray) -> jax.Array:
     """Host array -> device array of the same dtype (a plain transfer: no conversion to compile)."""
     return jax.device_put(np.ascontiguousarray(a))
-
-
-def _double_triangle_rows(p0, pa, pb, pc) -> np.ndarray:
-    """:func:`~mvdt_jax.features.double_triangle_np` of every row: points ``[R, 2]`` -> features
-    ``[R, 12]`` (float64), with the same floating-point operations so that every value is
-    bit-identical: its lengths are ``np.linalg.norm`` of one 2-vector, a BLAS dot product (fused
-    multiply-adds), which the elementwise sum of squares of :func:`double_triangle_np_batch` does not
-    reproduce."""
-
-    def norm(v):
-        return np.sqrt(np.vecdot(v, v))
-
-    def ang(at, p, q):
-        u, v = p - at, q - at
-        cross = np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
-        return np.arctan2(cross, u[:, 0] * v[:, 0] + u[:, 1] * v[:, 1])
-
-    l0a = norm(pa - p0)
-    angles = [ang(p0, pa, pb), ang(pa, p0, pb), ang(pb, p0, pa), ang(p0, pb, pc), ang(pb, p0, pc),
-              ang(pc, p0, pb)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        edges = np.stack([l0a, norm(pb - p0), norm(pb - pa), norm(pb - p0), norm(pc - p0), norm(pc - pb)],
-                         axis=-1) / l0a[:, None]
-    return np.concatenate([np.stack(angles, axis=-1), edges], axis=-1)
 
 
 def build_database(cat: Catalog, fov_deg: float, capacity: int | None = None,

@@ -24,7 +24,11 @@ def _angle_np(at, p, q):
 
 
 def double_triangle_np(p0, pa, pb, pc) -> np.ndarray:
-    """The 12-value feature of one view from four 2-D points (NumPy, float64)."""
+    """The 12-value feature of one view from four 2-D points (NumPy, float64).
+
+    A reference, written independently of :func:`double_triangle` on purpose (the tests and
+    :mod:`mvdt_jax.numpy_reference` check the production code against it); library code calls
+    :func:`double_triangle`."""
     p0, pa, pb, pc = (np.asarray(p, dtype=np.float64) for p in (p0, pa, pb, pc))
     d = np.linalg.norm
     l0a = d(pa - p0)
@@ -37,7 +41,8 @@ def double_triangle_np(p0, pa, pb, pc) -> np.ndarray:
 
 
 def double_triangle_np_batch(p0, pa, pb, pc) -> np.ndarray:
-    """:func:`double_triangle_np` for arrays of points ``[..., 2]`` -> ``[..., 12]`` (float64)."""
+    """:func:`double_triangle_np` for arrays of points ``[..., 2]`` -> ``[..., 12]`` (float64): a
+    reference for the tests, like :func:`double_triangle_np`."""
     p0, pa, pb, pc = (np.asarray(p, dtype=np.float64) for p in (p0, pa, pb, pc))
 
     def ang(at, p, q):
@@ -56,29 +61,49 @@ def double_triangle_np_batch(p0, pa, pb, pc) -> np.ndarray:
     return np.concatenate([angles, edges], axis=-1)
 
 
-def _angle(at, p, q):
+def _angle(at, p, q, xp, reduce_dot: bool):
     u, v = p - at, q - at
-    cross = jnp.abs(u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0])
-    dot = u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
-    return jnp.arctan2(cross, dot)  # atan2(0, 0) = 0: duplicate points give 0, never NaN
+    cross = xp.abs(u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0])
+    dot = xp.sum(u * v, axis=-1) if reduce_dot else u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1]
+    return xp.arctan2(cross, dot)  # never NaN: atan2(0, +0) = 0, atan2(0, -0) = pi
 
 
-def double_triangle(p0, pa, pb, pc):
-    """Feature ``[..., 12]`` from points ``[..., 2]`` (JAX). Where ``|P0 Pa| = 0`` the lengths are 0
-    (the caller marks such views invalid)."""
+def double_triangle(p0, pa, pb, pc, xp=jnp, *, reduce_dot: bool = False):
+    """Feature ``[..., 12]`` from points ``[..., 2]``. Where ``|P0 Pa| = 0`` the lengths are 0 (JAX) or
+    inf/NaN (NumPy); the caller marks such views invalid.
+
+    The one definition for device and host: ``xp=jax.numpy`` (default) in the points' dtype inside
+    the identifier's kernels; ``xp=np`` the same operations, in the same order, on float64 NumPy
+    arrays (the guide database build), but for the edge lengths: divided by ``|P0 Pa|`` on the host,
+    times its reciprocal on the device. ``reduce_dot``: the angles' dot products as a reduction
+    (``sum(u * v)``, which starts from +0) instead of ``u0 v0 + u1 v1``; the two differ only in the
+    sign of a zero dot product, i.e. the angle (0 or pi) at a point that duplicates a neighbour. The
+    database's skip table uses it, its main features and the identifier do not (their results as
+    they have always been)."""
+    if xp is np:
+        p0, pa, pb, pc = (np.asarray(p, dtype=np.float64) for p in (p0, pa, pb, pc))
 
     def norm(v):
-        return jnp.sqrt(jnp.sum(v * v, axis=-1))
+        return xp.sqrt(xp.sum(v * v, axis=-1))
+
+    def angle(at, p, q):
+        return _angle(at, p, q, xp, reduce_dot)
 
     l0a = norm(pa - p0)
-    inv = jnp.where(l0a > 0, 1.0 / jnp.where(l0a > 0, l0a, 1.0), 0.0)
+    if xp is np:  # float64 division (inf/NaN where l0a = 0: the database tests isfinite)
+        def scaled(ln):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return ln / l0a
+    else:  # times the reciprocal, 0 where l0a = 0
+        inv = xp.where(l0a > 0, 1.0 / xp.where(l0a > 0, l0a, 1.0), 0.0)
+
+        def scaled(ln):
+            return ln * inv
     l0b, lab, l0c, lbc = norm(pb - p0), norm(pb - pa), norm(pc - p0), norm(pc - pb)
-    angles = [
-        _angle(p0, pa, pb), _angle(pa, p0, pb), _angle(pb, p0, pa),
-        _angle(p0, pb, pc), _angle(pb, p0, pc), _angle(pc, p0, pb),
-    ]
-    edges = [l0a * inv, l0b * inv, lab * inv, l0b * inv, l0c * inv, lbc * inv]
-    return jnp.stack(angles + edges, axis=-1)
+    angles = [angle(p0, pa, pb), angle(pa, p0, pb), angle(pb, p0, pa),
+              angle(p0, pb, pc), angle(pb, p0, pc), angle(pc, p0, pb)]
+    edges = [scaled(ln) for ln in (l0a, l0b, lab, l0b, l0c, lbc)]
+    return xp.stack(angles + edges, axis=-1)
 
 
 def nearest_neighbours(xy, valid, k: int):

@@ -7,7 +7,8 @@ Conventions (SPEC "Notation"):
 - gnomonic (tangent-plane) coordinates of ``v`` about ``c`` are ``(v.e1, v.e2) / (v.c)``, dimensionless
   (radians near the centre); only defined for ``v.c > 0``.
 
-Host-side functions here use NumPy (float64); the ``*_jnp`` variants are for jitted kernels.
+Host-side functions here use NumPy (float64); the ``*_jnp`` variants are for jitted kernels;
+:func:`tangent_basis` serves both (its ``xp`` argument).
 """
 
 from __future__ import annotations
@@ -32,18 +33,39 @@ def unit_to_radec(v) -> tuple[np.ndarray, np.ndarray]:
     return ra, dec
 
 
-def tangent_basis(c) -> tuple[np.ndarray, np.ndarray]:
-    """East/north basis ``(e1, e2)`` ``[..., 3]`` of the tangent plane at unit vector(s) ``c [..., 3]``."""
-    c = np.asarray(c, dtype=np.float64)
-    z = np.broadcast_to(np.array([0.0, 0.0, 1.0]), c.shape)
-    e1 = np.cross(z, c)
-    n = np.linalg.norm(e1, axis=-1, keepdims=True)
-    polar = n[..., 0] < 1e-12
-    e1 = np.where(polar[..., None], np.array([1.0, 0.0, 0.0]), e1 / np.where(n > 0, n, 1.0))
+POLAR_TOL = 1e-12  # |z x c| below which c is a pole: east falls back to +x
+
+
+def tangent_basis(c, xp=np, *, zero_guard: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """East/north basis ``(e1, e2)`` ``[..., 3]`` of the tangent plane at unit vector(s) ``c [..., 3]``.
+
+    The one definition for host and device: ``xp=np`` (default) works in float64 on NumPy arrays;
+    ``xp=jax.numpy`` runs the same operations in ``c``'s dtype inside jitted kernels (simulators,
+    attitude fit; there ``c`` is one vector ``[3]``, vmapped by the callers). ``zero_guard``: divide
+    as ``where(d != 0, a / d, 0)`` (the attitude fit's form): the same values, as no divisor here is
+    0, but another XLA graph, whose fused float32 arithmetic rounds differently; kept so that the
+    attitudes stay bit-identical to what they have always been."""
+    if xp is np:
+        c = np.asarray(c, dtype=np.float64)
+    one = c.ndim == 1  # one vector: scalar norms and a dot product, as the kernels have always traced
+
+    def norm(v, keepdims=not one):
+        return xp.linalg.norm(v, axis=-1, keepdims=keepdims)
+
+    def div(a, d, zero):
+        if zero_guard:
+            ok = d != 0
+            return xp.where(ok, a / xp.where(ok, d, 1), 0)
+        return a / (xp.where(d > 0, d, 1.0) if zero else d)
+
+    e1 = xp.cross(xp.asarray([0.0, 0.0, 1.0], dtype=c.dtype), c)
+    n = norm(e1)
+    e1 = xp.where(n > POLAR_TOL, div(e1, n, True), xp.asarray([1.0, 0.0, 0.0], dtype=c.dtype))
     # make e1 exactly orthogonal to c even in the polar fallback
-    e1 = e1 - np.sum(e1 * c, axis=-1, keepdims=True) * c
-    e1 = e1 / np.linalg.norm(e1, axis=-1, keepdims=True)
-    e2 = np.cross(c, e1)
+    dot = xp.dot(e1, c) if one and xp is not np else xp.sum(e1 * c, axis=-1, keepdims=True)
+    e1 = e1 - dot * c
+    e1 = div(e1, norm(e1, keepdims=not one or zero_guard), False)
+    e2 = xp.cross(c, e1)
     return e1, e2
 
 

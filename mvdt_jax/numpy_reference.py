@@ -2,7 +2,10 @@
 
 It follows the paper's steps literally (a Python loop over references, views, guide stars in the
 brute-force search, and observed/guide star pairs in verification) and exists to check the JAX
-kernels on small inputs; it is far too slow for real work.
+kernels on small inputs; it is far too slow for real work. Its double-triangle feature is
+:func:`mvdt_jax.features.double_triangle_np`, written independently of the
+:func:`~mvdt_jax.features.double_triangle` that the database build and the JAX kernels share, on
+purpose: a reference must not share code with what it checks.
 """
 
 from __future__ import annotations

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .database import GuideDatabase
+from .geometry import tangent_basis
 
 PROTOCOLS = ("paper", "sensor", "camera")
 
@@ -116,16 +117,6 @@ def _paper_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: in
     return xy, valid, truth, overflow, info
 
 
-def _tangent_basis_jnp(b):
-    z = jnp.array([0.0, 0.0, 1.0], b.dtype)
-    e1 = jnp.cross(z, b)
-    n = jnp.linalg.norm(e1)
-    e1 = jnp.where(n > 1e-6, e1 / jnp.where(n > 0, n, 1.0), jnp.array([1.0, 0.0, 0.0], b.dtype))
-    e1 = e1 - jnp.dot(e1, b) * b
-    e1 = e1 / jnp.linalg.norm(e1)
-    return e1, jnp.cross(b, e1)
-
-
 def merge_into_brighter(pos, mag, ok, merge_px: float):
     """Blends of a frame's stars, brightest first: ``pos [C, 2]`` px, ``mag [C]`` (ascending: slot order is
     brightness order), ``ok [C]``. A star with a brighter star within ``merge_px`` is absorbed by the first
@@ -154,7 +145,7 @@ def _sensor_one(key, db: GuideDatabase, sigma, phi, n_max: int, n_false_slots: i
     b = jax.random.normal(key_bore, (3,))
     b = b / jnp.linalg.norm(b)
     roll = jax.random.uniform(key_roll, (), maxval=2.0 * jnp.pi)
-    e1, e2 = _tangent_basis_jnp(b)
+    e1, e2 = tangent_basis(b, jnp)
     cr, sr = jnp.cos(roll), jnp.sin(roll)
     ex, ey = cr * e1 + sr * e2, -sr * e1 + cr * e2
     uv = db.unit_vectors

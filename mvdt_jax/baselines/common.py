@@ -461,12 +461,22 @@ def run_bucketed(kernel, geo: Geometry, chunk_for, extra_args=(), buckets=BUCKET
     return labels, n_matched, identified, tries
 
 
-def finish(tables: CatalogTables, labels_idx, n_matched, identified, tries, valid, single: bool):
-    """Catalog indices -> catalog ids, masked by ``valid``; squeeze a single map."""
+def finish(tables: CatalogTables, labels_idx, n_matched, identified, tries, valid) -> BaselineResult:
+    """Catalog indices ``[B, N]`` -> catalog ids, masked by ``valid``."""
     ids = np.asarray(tables.ids)
     lab = np.where((labels_idx >= 0) & valid, ids[np.maximum(labels_idx, 0)], -1).astype(np.int32)
     nm = (lab >= 0).sum(axis=1).astype(np.int32)
-    res = BaselineResult(lab, nm, np.asarray(identified, bool) & (nm > 0), np.asarray(tries, np.int32))
+    return BaselineResult(lab, nm, np.asarray(identified, bool) & (nm > 0), np.asarray(tries, np.int32))
+
+
+def run_baseline(db, xy, valid, geometry: dict, solve) -> BaselineResult:
+    """The entry of every baseline's ``identify``: ``xy [N, 2]`` (one map) or ``[B, N, 2]`` and
+    ``valid`` -> :func:`observed_geometry` with ``geometry`` (its keywords ``scale``, ``f_px``,
+    ``width_px``, ``height_px``, ``parity``, ``tol``, ``match_tol``) and ``db.fov_deg``; then
+    ``solve(geo)``, the baseline's batched search, gives a :class:`BaselineResult` of ``[B, ...]``
+    arrays, returned without the map axis for a single map."""
+    single = np.ndim(xy) == 2
+    res = solve(observed_geometry(xy, valid, fov_deg=db.fov_deg, **geometry))
     if single:
         res = BaselineResult(*(a[0] for a in res))
     return res

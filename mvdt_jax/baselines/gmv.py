@@ -41,7 +41,7 @@ from .common import (
     build_tables,
     finish,
     fit_and_relabel,
-    observed_geometry,
+    run_baseline,
     run_bucketed,
     window_size,
 )
@@ -246,50 +246,43 @@ def identify(
     Returns:
         :class:`~mvdt_jax.baselines.common.BaselineResult` (labels are catalog ids, -1 = none).
     """
-    single = np.ndim(xy) == 2
-    geo = observed_geometry(
-        xy,
-        valid,
-        scale=scale,
-        f_px=f_px,
-        width_px=width_px,
-        height_px=height_px,
-        parity=parity,
-        fov_deg=db.fov_deg,
-        tol=tol,
-        match_tol=match_tol,
-    )
-    t = db.tables
-    if method not in ("auto", "scatter", "dense"):
-        raise ValueError(f"method must be 'auto', 'scatter' or 'dense', got {method!r}")
-    w = window_size(t, geo.tol)
-    dense = method == "dense" or (method == "auto" and w > dense_above)
-    step = float(quantum) * geo.tol
-    cum = db.cumulative_counts(step) if dense else jnp.zeros((1, 1), jnp.float32)
+    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
+                    match_tol=match_tol)
 
-    def chunk_for(n):
-        if dense:
-            per_map = n * (cum.shape[0] + 2 * t.n_stars) * 4 + n * n * 64
-        else:
-            per_map = 4 * (n * (n - 1) // 2) * w * 12 + n * t.n_stars * 4
-        return max(1, min(64, int(memory_budget // max(per_map, 1))))
+    def solve(geo):
+        t = db.tables
+        if method not in ("auto", "scatter", "dense"):
+            raise ValueError(f"method must be 'auto', 'scatter' or 'dense', got {method!r}")
+        w = window_size(t, geo.tol)
+        dense = method == "dense" or (method == "auto" and w > dense_above)
+        step = float(quantum) * geo.tol
+        cum = db.cumulative_counts(step) if dense else jnp.zeros((1, 1), jnp.float32)
 
-    kernel = partial(
-        _gmv_batch,
-        window=w,
-        dense=dense,
-        verify_fraction=float(verify_fraction),
-        min_votes=int(min_votes),
-        relabel=bool(relabel),
-        min_matches=int(min_matches),
-    )
-    out = run_bucketed(
-        kernel,
-        geo,
-        chunk_for,
-        extra_args=(t, cum, jnp.float32(geo.tol), jnp.float32(geo.match_tol), jnp.float32(step)),
-    )
-    return finish(t, *out, geo.valid, single)
+        def chunk_for(n):
+            if dense:
+                per_map = n * (cum.shape[0] + 2 * t.n_stars) * 4 + n * n * 64
+            else:
+                per_map = 4 * (n * (n - 1) // 2) * w * 12 + n * t.n_stars * 4
+            return max(1, min(64, int(memory_budget // max(per_map, 1))))
+
+        kernel = partial(
+            _gmv_batch,
+            window=w,
+            dense=dense,
+            verify_fraction=float(verify_fraction),
+            min_votes=int(min_votes),
+            relabel=bool(relabel),
+            min_matches=int(min_matches),
+        )
+        out = run_bucketed(
+            kernel,
+            geo,
+            chunk_for,
+            extra_args=(t, cum, jnp.float32(geo.tol), jnp.float32(geo.match_tol), jnp.float32(step)),
+        )
+        return finish(t, *out, geo.valid)
+
+    return run_baseline(db, xy, valid, geometry, solve)
 
 
 def votes_numpy(db: GMVDatabase, v, valid, tol):

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..catalog import Catalog
-from .common import BaselineResult, CatalogTables, angle_np, build_tables, observed_geometry
+from .common import BaselineResult, CatalogTables, angle_np, build_tables, run_baseline
 
 NAME = "Pyramid"
 
@@ -215,34 +215,24 @@ def identify(
     geometry (see :func:`mvdt_jax.baselines.common.observed_geometry`). ``max_triples`` bounds the
     search per map; ``time_limit_s`` (optional) per map too. Returns a
     :class:`~mvdt_jax.baselines.common.BaselineResult`."""
-    single = np.ndim(xy) == 2
-    geo = observed_geometry(
-        xy,
-        valid,
-        scale=scale,
-        f_px=f_px,
-        width_px=width_px,
-        height_px=height_px,
-        parity=parity,
-        fov_deg=db.fov_deg,
-        tol=tol,
-        match_tol=match_tol,
-    )
-    b, n = geo.valid.shape
-    ids = db.host["ids"]
-    labels = np.full((b, n), -1, np.int32)
-    tries = np.zeros(b, np.int32)
-    for m in range(b):
-        idx = np.nonzero(geo.valid[m])[0]
-        v = geo.vectors[m, idx].astype(np.float64)
-        v /= np.linalg.norm(v, axis=1, keepdims=True) if len(v) else 1.0
-        t0 = time.perf_counter()
-        lab, tr = identify_one(db, v, geo.tol, geo.match_tol, max_triples, max_candidates, min_matches)
-        del t0
-        labels[m, idx] = np.where(lab >= 0, ids[np.maximum(lab, 0)], -1)
-        tries[m] = tr
-    nm = (labels >= 0).sum(axis=1).astype(np.int32)
-    res = BaselineResult(labels, nm, nm > 0, tries)
-    if single:
-        res = BaselineResult(*(x[0] for x in res))
-    return res
+    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
+                    match_tol=match_tol)
+
+    def solve(geo):
+        b, n = geo.valid.shape
+        ids = db.host["ids"]
+        labels = np.full((b, n), -1, np.int32)
+        tries = np.zeros(b, np.int32)
+        for m in range(b):
+            idx = np.nonzero(geo.valid[m])[0]
+            v = geo.vectors[m, idx].astype(np.float64)
+            v /= np.linalg.norm(v, axis=1, keepdims=True) if len(v) else 1.0
+            t0 = time.perf_counter()
+            lab, tr = identify_one(db, v, geo.tol, geo.match_tol, max_triples, max_candidates, min_matches)
+            del t0
+            labels[m, idx] = np.where(lab >= 0, ids[np.maximum(lab, 0)], -1)
+            tries[m] = tr
+        nm = (labels >= 0).sum(axis=1).astype(np.int32)
+        return BaselineResult(labels, nm, nm > 0, tries)
+
+    return run_baseline(db, xy, valid, geometry, solve)

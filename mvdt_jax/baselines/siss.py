@@ -30,7 +30,6 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..catalog import Catalog
 from .common import (
@@ -39,7 +38,7 @@ from .common import (
     build_tables,
     finish,
     fit_and_relabel,
-    observed_geometry,
+    run_baseline,
     run_bucketed,
     window_size,
 )
@@ -216,58 +215,51 @@ def identify(
     """Identify star maps with SISS (approx.), given the true camera geometry (see
     :func:`mvdt_jax.baselines.common.observed_geometry`). Returns a
     :class:`~mvdt_jax.baselines.common.BaselineResult`."""
-    single = np.ndim(xy) == 2
-    geo = observed_geometry(
-        xy,
-        valid,
-        scale=scale,
-        f_px=f_px,
-        width_px=width_px,
-        height_px=height_px,
-        parity=parity,
-        fov_deg=db.fov_deg,
-        tol=tol,
-        match_tol=match_tol,
-    )
-    t = db.tables
-    w = window_size(t, geo.tol)
-    dense = method == "dense" or (method == "auto" and w > dense_above)
-    step = float(quantum) * geo.tol
-    cum = db.gmv.cumulative_counts(step) if dense else jnp.zeros((1, 1), jnp.float32)
-    rho = math.radians(db.fov_deg * float(pattern_frac))
-    m2 = t.nbr_index.shape[1]
+    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
+                    match_tol=match_tol)
 
-    def chunk_for(n):
-        per_map = (
-            n_refs * (cum.shape[0] + 2 * t.n_stars) * 4
-            + n_refs * shortlist * n_neighbours * m2
-            + (0 if dense else n_refs * n_neighbours * w * 24)
-            + 12 * n * m2 * 16
+    def solve(geo):
+        t = db.tables
+        w = window_size(t, geo.tol)
+        dense = method == "dense" or (method == "auto" and w > dense_above)
+        step = float(quantum) * geo.tol
+        cum = db.gmv.cumulative_counts(step) if dense else jnp.zeros((1, 1), jnp.float32)
+        rho = math.radians(db.fov_deg * float(pattern_frac))
+        m2 = t.nbr_index.shape[1]
+
+        def chunk_for(n):
+            per_map = (
+                n_refs * (cum.shape[0] + 2 * t.n_stars) * 4
+                + n_refs * shortlist * n_neighbours * m2
+                + (0 if dense else n_refs * n_neighbours * w * 24)
+                + 12 * n * m2 * 16
+            )
+            return max(1, min(64, int(memory_budget // per_map)))
+
+        kernel = partial(
+            _siss_batch,
+            window=w,
+            dense=dense,
+            n_refs=int(n_refs),
+            n_neighbours=int(n_neighbours),
+            shortlist=int(shortlist),
+            n_verify=int(n_verify),
+            n_partners=int(n_partners),
+            min_matches=int(min_matches),
         )
-        return max(1, min(64, int(memory_budget // per_map)))
+        out = run_bucketed(
+            kernel,
+            geo,
+            chunk_for,
+            extra_args=(
+                t,
+                cum,
+                jnp.float32(geo.tol),
+                jnp.float32(geo.match_tol),
+                jnp.float32(step),
+                jnp.float32(rho),
+            ),
+        )
+        return finish(t, *out, geo.valid)
 
-    kernel = partial(
-        _siss_batch,
-        window=w,
-        dense=dense,
-        n_refs=int(n_refs),
-        n_neighbours=int(n_neighbours),
-        shortlist=int(shortlist),
-        n_verify=int(n_verify),
-        n_partners=int(n_partners),
-        min_matches=int(min_matches),
-    )
-    out = run_bucketed(
-        kernel,
-        geo,
-        chunk_for,
-        extra_args=(
-            t,
-            cum,
-            jnp.float32(geo.tol),
-            jnp.float32(geo.match_tol),
-            jnp.float32(step),
-            jnp.float32(rho),
-        ),
-    )
-    return finish(t, *out, geo.valid, single)
+    return run_baseline(db, xy, valid, geometry, solve)

@@ -40,7 +40,7 @@ from .common import (
     build_tables,
     finish,
     fit_and_relabel,
-    observed_geometry,
+    run_baseline,
     run_bucketed,
 )
 
@@ -183,29 +183,22 @@ def identify(
     """Identify star maps with STOD (approx.), given the true camera geometry (see
     :func:`mvdt_jax.baselines.common.observed_geometry`). Returns a
     :class:`~mvdt_jax.baselines.common.BaselineResult`; ``tries`` = references with a unique match."""
-    single = np.ndim(xy) == 2
-    geo = observed_geometry(
-        xy,
-        valid,
-        scale=scale,
-        f_px=f_px,
-        width_px=width_px,
-        height_px=height_px,
-        parity=parity,
-        fov_deg=db.fov_deg,
-        tol=tol,
-        match_tol=match_tol,
-    )
-    k, cap = db.pattern.shape
+    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
+                    match_tol=match_tol)
 
-    def chunk_for(n):
-        per_map = n_refs * k * cap * 5 + 9 * n * db.tables.nbr_index.shape[1] * 16
-        return max(1, min(64, int(memory_budget // per_map)))
+    def solve(geo):
+        k, cap = db.pattern.shape
 
-    kernel = partial(
-        _stod_batch, n_refs=int(n_refs), min_neighbours=int(min_neighbours), min_matches=int(min_matches)
-    )
-    out = run_bucketed(
-        kernel, geo, chunk_for, extra_args=(db, jnp.float32(geo.tol), jnp.float32(geo.match_tol))
-    )
-    return finish(db.tables, *out, geo.valid, single)
+        def chunk_for(n):
+            per_map = n_refs * k * cap * 5 + 9 * n * db.tables.nbr_index.shape[1] * 16
+            return max(1, min(64, int(memory_budget // per_map)))
+
+        kernel = partial(
+            _stod_batch, n_refs=int(n_refs), min_neighbours=int(min_neighbours), min_matches=int(min_matches)
+        )
+        out = run_bucketed(
+            kernel, geo, chunk_for, extra_args=(db, jnp.float32(geo.tol), jnp.float32(geo.match_tol))
+        )
+        return finish(db.tables, *out, geo.valid)
+
+    return run_baseline(db, xy, valid, geometry, solve)
