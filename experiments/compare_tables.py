@@ -20,6 +20,17 @@ EXPERIMENT = "compare"
 TABLE_PROTOCOLS = ("paper", "sensor")  # the (sigma, phi) protocols these tables show
 
 
+def legend_entries(axes) -> tuple[list, list]:
+    """Every labelled artist of a figure's ``axes`` once (first occurrence), for one shared legend."""
+    handles, names = [], []
+    for ax in axes.flat:
+        for h, nm in zip(*ax.get_legend_handles_labels(), strict=True):
+            if nm not in names:
+                handles.append(h)
+                names.append(nm)
+    return handles, names
+
+
 def finished(rec) -> bool:
     """Whether ``rec`` is a finished comparison record."""
     return (
@@ -256,12 +267,7 @@ def plot(df, path: Path) -> Path:
                         ax.set_xlabel(name, fontsize=8)
                     if 2 * j + k == 0:
                         ax.set_ylabel(f"{protocol}: star accuracy %" + (" (zoom)" if row else ""), fontsize=8)
-    handles, names = [], []
-    for ax in axes.flat:
-        for h, nm in zip(*ax.get_legend_handles_labels(), strict=True):
-            if nm not in names:
-                handles.append(h)
-                names.append(nm)
+    handles, names = legend_entries(axes)
     order = sorted(range(len(names)), key=lambda t: _order(names[t]))
     handles, names = [handles[t] for t in order], [names[t] for t in order]
     ncol = 4

@@ -28,9 +28,10 @@ import json
 import os
 import platform
 import subprocess
-import tempfile
 import time
 from pathlib import Path
+
+from experiments.tables import atomic_write
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -74,19 +75,11 @@ def environment() -> dict:
 
 def write_record(folder, name: str, record: dict) -> Path:
     """Write ``record`` as ``folder/name.json`` atomically."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / f"{name}.json"
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
+    def dump(tmp):
+        with open(tmp, "w") as f:
             json.dump(record, f, indent=1, sort_keys=True, default=_jsonable)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+
+    return atomic_write(Path(folder) / f"{name}.json", dump)
 
 
 def read_record(path) -> dict | None:

@@ -38,7 +38,7 @@ import numpy as np
 import pandas as pd
 
 from experiments import compare_tables, records
-from experiments.compare_tables import dodge, full_floor, gapped, zoom_floor
+from experiments.compare_tables import dodge, full_floor, gapped, legend_entries, zoom_floor
 from experiments.tables import atomic_write, markdown_table
 from experiments.tables import write_csv as _write_csv
 from experiments.tables import write_text as _write_text
@@ -448,12 +448,7 @@ def plot_fig9(d: pd.DataFrame, fov_deg: float, path: Path) -> Path:
                 ax.set_title(f"zoom: {zlo:g}–100 % (shaded above)", fontsize=9)
             if col == 0:
                 ax.set_ylabel("star accuracy %" + (" (zoom)" if row == 1 else ""))
-    handles, names = [], []
-    for ax in axes.flat:
-        for h, nm in zip(*ax.get_legend_handles_labels(), strict=True):
-            if nm not in names:
-                handles.append(h)
-                names.append(nm)
+    handles, names = legend_entries(axes)
     handles.append(plt.Line2D([], [], marker="D", mfc="none", color="k", linestyle="none"))
     names.append(f"paper's value ({PAPER_REF}, Tables 1–3), in its row's colour")
     ncol = 3
