@@ -67,6 +67,12 @@ def camera_frame(results_dir) -> pd.DataFrame:
     return df
 
 
+def frames_per_cell(sub: pd.DataFrame) -> str:
+    """``"1000"``, or ``"50–200"`` where cells of one algorithm ran on different numbers of frames."""
+    ns = sorted(int(v) for v in sub["n_maps"].unique())
+    return str(ns[0]) if len(ns) == 1 else f"{ns[0]}–{ns[-1]}"
+
+
 def _row_order(label: str) -> tuple:
     for i, p in enumerate(("MVDT-SI faithful", "MVDT-SI improved", "GMV", "Pyramid", "tetra3rs", "cedar")):
         if label.startswith(p):
@@ -141,7 +147,7 @@ def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
 
     labels = sorted(df["label"].unique(), key=_row_order)
     # one row per algorithm: map success | wrong-ID rate
-    fig, axes = plt.subplots(len(labels), 2, figsize=(9.0, 3.3 * len(labels)), squeeze=False)
+    fig, axes = plt.subplots(len(labels), 2, figsize=(9.6, 3.5 * len(labels)), squeeze=False)
     for j, lab in enumerate(labels):
         sub = df[df["label"] == lab]
         for i, (col, title, cmap, vmax) in enumerate((("map_success", "map success %", "viridis", 100.0),
@@ -160,7 +166,7 @@ def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
             ax.set_xlabel("detection limit (50 %, V)")
             ax.set_ylabel("catalog depth (V)")
             fig.colorbar(im, ax=ax, shrink=0.8)
-            ax.set_title(f"{lab} ({int(sub['n_maps'].iloc[0])} frames): {title}", fontsize=9)
+            ax.set_title(f"{lab}\n({frames_per_cell(sub)} frames per cell): {title}", fontsize=9)
     fig.suptitle(f"camera {camera}: camera protocol, catalog depth x detection limit\n"
                  "(† = given the true plate scale)", fontsize=11)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / len(labels) / 3.3))  # room for the two-line title
@@ -216,8 +222,7 @@ def build_camera_report(results_dir="results") -> list[Path]:
         for lab in sorted(cdf["label"].unique(), key=_row_order):
             sub = cdf[cdf["label"] == lab]
             ms, wr = _grid(sub, "map_success"), _grid(sub, "wrong_id_rate")
-            n = int(sub["n_maps"].iloc[0])
-            lines += [f"## {camera}: {lab} ({n} frames per cell)", "",
+            lines += [f"## {camera}: {lab} ({frames_per_cell(sub)} frames per cell)", "",
                       "| depth \\ limit | " + " | ".join(f"{v:g}" for v in ms.columns) + " |",
                       "|---" * (len(ms.columns) + 1) + "|"]
             for d in ms.index:
