@@ -317,7 +317,7 @@ class Runner:
         t0 = time.perf_counter()
         if self.algo.kind == "mvdt":
             extra = {}
-            if self.protocol == "sensor" and self.algo.mode == "improved":
+            if self.protocol == "sensor":  # as the sweep: a real camera knows its optical axis
                 extra["optical_centre"] = (SENSOR_WIDTH_PX / 2.0, SENSOR_WIDTH_PX / 2.0)
             elif self.protocol == "camera":  # what the sweep's camera cells give (camera_cells.py)
                 extra["optical_centre"] = (self.camera.width_px / 2.0, self.camera.height_px / 2.0)
