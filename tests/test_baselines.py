@@ -379,6 +379,7 @@ def _compare_cfg(overrides):
         return compose("compare", overrides=list(overrides))
 
 
+@pytest.mark.slow
 def test_compare_tiny_run_writes_records_tables_and_figure(tmp_path):
     from experiments import compare, records
 

@@ -34,6 +34,7 @@ def _md_tables(text):
     return tables
 
 
+@pytest.mark.slow
 def test_smoke_run_writes_parsable_tables(tmp_path):
     bench.main(["--preset", "smoke", "--out", str(tmp_path)])
     df = pd.read_csv(tmp_path / "tables" / "perf.csv")

@@ -48,6 +48,7 @@ def ragged(db12):
     return xy, valid
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lam", [None, 5])
 def test_buckets_give_the_unbucketed_labels(db12, ragged, lam):
     xy, valid = ragged

@@ -27,6 +27,7 @@ def frames():
     return base, cat, db, maps
 
 
+@pytest.mark.slow
 def test_brightest_references_are_the_brightest(frames):
     base, _, db, maps = frames
     flux = np.asarray(maps.info["flux"])
@@ -88,6 +89,7 @@ def test_peer_order_from_measured_flux():
     assert frame_orders(valid, "random", None, {}, 0, flux=flux)[1] == [None]
 
 
+@pytest.mark.slow
 def test_compare_camera_protocol_tiny_run(tmp_path):
     cfg = compare_cfg(["protocols=[camera]", "algorithms=[pyramid,mvdt_improved]", "depths=[6.0]",
                        "limits=[6.5]", "n_maps=6", "report=false", f"results_dir={tmp_path}"])

@@ -65,6 +65,7 @@ def _wcs(bore, roll, f_px):
     return w
 
 
+@pytest.mark.slow
 def test_paper_and_sensor_unchanged(db12):
     """The arrays were saved from the code before the camera protocol was added."""
     ref = np.load(REFERENCE)
@@ -339,6 +340,7 @@ def test_false_detections_and_faint_stars(db, sky):
     assert np.all((truth[blend] == -1) | np.isin(truth[blend], np.asarray(db.ids)))
 
 
+@pytest.mark.slow
 def test_identifier_solves_easy_frames(db, sky):
     cam = CameraModel(width_px=W_PX, height_px=H_PX, fov_deg=FOV_DEG, detect_mag50=6.3,
                       detect_width_mag=0.1, mag_noise=0.02, centroid_noise_px=0.05, centroid_ref_mag=5.0,

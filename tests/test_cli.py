@@ -171,6 +171,7 @@ def test_write_identification_csv_round_trip(tmp_path):
 # ------------------------------------------------------------------------ identify: good maps
 
 
+@pytest.mark.slow
 def test_cli_contest_map_json_out_plot(tmp_path, capsys):
     out_csv, png = tmp_path / "ids.csv", tmp_path / "map.png"
     rc, out, err = run_cli(capsys, "identify", XINGTU01, "--catalog", "contest2019", "--fov", 12,
@@ -375,6 +376,7 @@ def test_compilation_cache_dir(monkeypatch, tmp_path):
     assert cli.compilation_cache_dir() == str(tmp_path / "xdg" / "mvdt_jax" / "xla")
 
 
+@pytest.mark.slow
 def test_cli_keeps_compiled_kernels_between_runs(tmp_path):
     """A run writes XLA's compiled kernels to the cache folder (a second run loads them: about 2x faster
     start-up here, docs/CLI.md); ``--no-cache`` writes nothing."""

@@ -108,6 +108,7 @@ def tiny(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_sweep_writes_records_tables_figures(tiny):
     recs = records.load_records(tiny / "records" / "sweep")
     assert sorted((r["sigma"], r["phi"]) for r in recs) == [(0, 0), (0, 2), (1, 0), (1, 2)]
@@ -397,6 +398,7 @@ CAMERA_TINY = ["protocol=camera", "catalog=hipparcos", "grid=depth", "depths=[6.
                "n_maps=16", "batch_size=16", "progress=false", "mode=improved", "compilation_cache=null"]
 
 
+@pytest.mark.slow
 def test_camera_depth_grid_smoke(tmp_path):
     """protocol=camera grid=depth end to end on a tiny grid: one record per (depth, limit) cell with the
     kinds counted apart, a resumed run computes nothing, and the report writes its table and figure."""

@@ -70,6 +70,7 @@ def _labels_by_position(sol, frame_xy, truth_xy, truth_ids):
     return sol.labels[near], truth_ids[j[near]]
 
 
+@pytest.mark.slow
 def test_cli_images_many_files_wcs_centroids(tmp_path, capsys, star_images):
     paths = [str(p) for p, _, _ in star_images]
     bad = tmp_path / "broken.png"
@@ -111,6 +112,7 @@ def test_cli_images_many_files_wcs_centroids(tmp_path, capsys, star_images):
         assert [s["star_id"] for s in res["stars"]] == lab.tolist()
 
 
+@pytest.mark.slow
 def test_cli_image_plot_blank_and_mirrored_images(tmp_path, capsys, star_images):
     path, truth_xy, _ = star_images[0]
     png = tmp_path / "over.png"
@@ -147,6 +149,7 @@ def test_cli_version_and_output_checked_first(tmp_path, capsys, star_images):
 # ------------------------------------------------------------------------------- the library's pipeline
 
 
+@pytest.mark.slow
 def test_solver_compiles_once_and_equals_the_batch(db12, star_images):
     from mvdt_jax.image import extract_centroids, read_image
 
@@ -173,6 +176,7 @@ def test_solver_compiles_once_and_equals_the_batch(db12, star_images):
     assert small.summary["n_points"] == 8
 
 
+@pytest.mark.slow
 def test_too_few_points_and_empty_frames(db12):
     cam = Camera(12.0, W_PX, H_PX)
     sols = solve_frames([Frame(np.array(["a", "b", "c"]), np.array([[10.0, 10], [100, 50], [300, 200]])),
@@ -239,6 +243,7 @@ def test_coincidence_probability():
     assert coincidence_probability(10, 0, 10, 1.0, area) == 1.0
 
 
+@pytest.mark.slow
 def test_random_point_sets_are_not_identified():
     """Random points in a frame, solved as real frames are (deep catalog, improved mode): none accepted."""
     rng = np.random.default_rng(3)

@@ -43,6 +43,7 @@ def test_svst_matches_numpy_loops(small_db, small_maps):
         np.testing.assert_array_equal(res.labels[b], ref["labels"])
 
 
+@pytest.mark.slow
 def test_brute_force_equals_window(db12, maps12):
     a = _np(mj.identify(db12, maps12.xy, maps12.valid, matcher="brute"))
     b = _np(mj.identify(db12, maps12.xy, maps12.valid, matcher="window", window=128))
@@ -51,6 +52,7 @@ def test_brute_force_equals_window(db12, maps12):
     assert np.all(a.window_certified == 1.0)
 
 
+@pytest.mark.slow
 def test_paper_protocol_clean_maps_are_identified(db12):
     maps = mj.simulate(db12, 8, n_maps=64)
     m = mj.evaluate(mj.identify(db12, maps.xy, maps.valid).labels, maps.truth, maps.valid)
@@ -87,6 +89,7 @@ def test_mirrored_input_with_parity(db12, maps12):
         mj.identify(db12, mirrored, maps12.valid, parity="flipped")
 
 
+@pytest.mark.slow
 def test_auto_parity_keeps_the_verified_one(db12):
     maps = mj.simulate(db12, 8, n_maps=8, protocol="sensor", noise_px=0.2)
     xy = np.asarray(maps.xy)
@@ -103,6 +106,7 @@ def test_auto_parity_keeps_the_verified_one(db12):
     np.testing.assert_allclose(res.centre_xy[ok], 512.0, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_padding_never_changes_a_result(db12, maps12):
     base = _np(mj.identify(db12, maps12.xy, maps12.valid))
     xy = np.asarray(maps12.xy)
@@ -120,6 +124,7 @@ def test_single_map_equals_batch_row(db12, maps12):
     np.testing.assert_array_equal(one.labels, batch.labels[3])
 
 
+@pytest.mark.slow
 def test_second_call_same_shape_does_not_retrace(db12):
     a = mj.simulate(db12, 20, n_maps=16, n_max=70)
     b = mj.simulate(db12, 21, n_maps=16, n_max=70)
@@ -138,6 +143,7 @@ def test_lambda_subset_is_keyed(db12, maps12):
     assert np.all(a.ref_index < maps12.xy.shape[1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("n_points", [0, 1, 3])
 def test_too_few_points_gives_all_minus_one(db12, n_points):
     xy = np.random.default_rng(0).normal(size=(n_points, 2)).astype(np.float32)
@@ -158,6 +164,7 @@ def test_all_false_stars_give_no_confident_ids(db12):
     assert np.all(res.n_matched < 25)
 
 
+@pytest.mark.slow
 def test_duplicate_and_collinear_points(db12, maps12):
     xy = np.asarray(maps12.xy[0]).copy()
     n = int(np.asarray(maps12.valid[0]).sum())
@@ -208,6 +215,7 @@ def test_labels_dtype_and_jax_input(db12, maps12):
     assert res.labels.dtype == jnp.int32 and res.score.dtype == jnp.float32
 
 
+@pytest.mark.slow
 def test_strip_verification_equals_full(db12):
     maps = mj.simulate(db12, 9, n_maps=32, sigma=2, phi=1, n_max=72)
     a = _np(mj.identify(db12, maps.xy, maps.valid, strip=0))

@@ -15,6 +15,7 @@ def noisy(db12):
     return mj.simulate(db12, 31, n_maps=64, sigma=2, phi=2, n_max=88)
 
 
+@pytest.mark.slow
 def test_improved_beats_faithful_with_false_and_missing_stars(db12, noisy):
     f = mj.evaluate(mj.identify(db12, noisy.xy, noisy.valid, lam=10).labels, noisy.truth, noisy.valid)
     i = mj.evaluate(mj.identify(db12, noisy.xy, noisy.valid, lam=10, mode="improved").labels,
@@ -216,6 +217,7 @@ SWITCH_CHECKS = {"reference": _check_reference, "n_cand": _check_n_cand, "one_to
                  "verify_top": _check_verify_top}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("switch", sorted(set(IMPROVED) - {"chunk", "buckets"}))
 def test_each_switch_can_be_turned_off(switch_maps, switch_base, switched, switch):
     """Each switch of IMPROVED (but chunk and buckets, which change no label) off changes what it is
@@ -224,6 +226,7 @@ def test_each_switch_can_be_turned_off(switch_maps, switch_base, switched, switc
     SWITCH_CHECKS[switch](switched(**SHARED[switch]), switch_maps, switch_base, switched)
 
 
+@pytest.mark.slow
 def test_sensor_attitude_and_scale_are_recovered(db12):
     maps = mj.simulate(db12, 4, n_maps=24, protocol="sensor", noise_px=0.3, width_px=1024)
     res = _np(mj.identify(db12, maps.xy, maps.valid, mode="improved", optical_centre=(512, 512)))
@@ -242,6 +245,7 @@ def test_sensor_attitude_and_scale_are_recovered(db12):
     assert m["wrong_id_rate"] == 0
 
 
+@pytest.mark.slow
 def test_all_false_stars_are_rejected(db12):
     rng = np.random.default_rng(1)
     xy = rng.uniform(-0.15, 0.15, size=(32, 25, 2)).astype(np.float32)
@@ -250,6 +254,7 @@ def test_all_false_stars_are_rejected(db12):
     assert (res.labels >= 0).mean() <= 0.01
 
 
+@pytest.mark.slow
 def test_improved_is_rotation_invariant(db12, noisy):
     base = _np(mj.identify(db12, noisy.xy, noisy.valid, mode="improved"))
     th = 2.1
@@ -258,6 +263,7 @@ def test_improved_is_rotation_invariant(db12, noisy):
     assert np.mean(np.all(res.labels == base.labels, axis=1)) >= 0.95
 
 
+@pytest.mark.slow
 def test_faithful_also_reports_an_attitude(db12):
     maps = mj.simulate(db12, 6, n_maps=8, protocol="sensor", noise_px=0.0)
     res = _np(mj.identify(db12, maps.xy, maps.valid))
@@ -266,6 +272,7 @@ def test_faithful_also_reports_an_attitude(db12):
     assert np.all(np.isfinite(res.quaternion[res.attitude_ok]))
 
 
+@pytest.mark.slow
 def test_skip_views_identify_a_reference_whose_nearest_neighbour_is_missing(contest, db12):
     """Maps of one guide star and its 2nd..6th nearest neighbours (the nearest is missing, as when it
     lies outside the frame): the one-missing-neighbour views find them; without them most fail."""

@@ -65,6 +65,7 @@ def _pad(frames):
     return xy, valid, truth
 
 
+@pytest.mark.slow
 def test_astropy_frames_identify_with_defaults(frames):
     cat, db, fr = frames
     xy, valid, truth = _pad(fr)
@@ -77,6 +78,7 @@ def test_astropy_frames_identify_with_defaults(frames):
             assert not np.asarray(res.mirrored).any()
 
 
+@pytest.mark.slow
 def test_astropy_frames_attitude_and_wcs_agree_with_astropy(frames):
     cat, db, fr = frames
     sols = solve_frames([Frame(np.arange(len(p)).astype(str), p) for p, _, _ in fr],
@@ -99,6 +101,7 @@ def test_astropy_frames_attitude_and_wcs_agree_with_astropy(frames):
         assert np.max(np.hypot(x - corners[:, 0], y - corners[:, 1])) < 1.5
 
 
+@pytest.mark.slow
 def test_mirrored_astropy_frames_are_never_solved_as_physical(frames):
     cat, db, fr = frames
     mirrored = [(np.stack([W_PX - 1 - p[:, 0], p[:, 1]], axis=1), ids, w) for p, ids, w in fr]
