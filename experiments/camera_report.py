@@ -73,13 +73,6 @@ def frames_per_cell(sub: pd.DataFrame) -> str:
     return str(ns[0]) if len(ns) == 1 else f"{ns[0]}–{ns[-1]}"
 
 
-def _row_order(label: str) -> tuple:
-    for i, p in enumerate(("MVDT-SI faithful", "MVDT-SI improved", "GMV", "Pyramid", "tetra3rs", "cedar")):
-        if label.startswith(p):
-            return (i, label)
-    return (9, label)
-
-
 def _grid(sub: pd.DataFrame, col: str) -> pd.DataFrame:
     return sub.pivot_table(index="catalog_mag_limit", columns="detect_limit", values=col, aggfunc="first")
 
@@ -145,7 +138,7 @@ def plot_camera(df: pd.DataFrame, camera: str, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = sorted(df["label"].unique(), key=_row_order)
+    labels = sorted(df["label"].unique(), key=compare_tables.row_order)
     # one row per algorithm: map success | wrong-ID rate
     fig, axes = plt.subplots(len(labels), 2, figsize=(9.6, 3.5 * len(labels)), squeeze=False)
     for j, lab in enumerate(labels):
@@ -219,7 +212,7 @@ def build_camera_report(results_dir="results") -> list[Path]:
                                                                 index=False)
     written.append(results_dir / "tables" / "camera_depth.csv")
     for camera, cdf in df.groupby("camera_key"):
-        for lab in sorted(cdf["label"].unique(), key=_row_order):
+        for lab in sorted(cdf["label"].unique(), key=compare_tables.row_order):
             sub = cdf[cdf["label"] == lab]
             ms, wr = _grid(sub, "map_success"), _grid(sub, "wrong_id_rate")
             lines += [f"## {camera}: {lab} ({frames_per_cell(sub)} frames per cell)", "",

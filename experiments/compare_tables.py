@@ -53,7 +53,8 @@ def row_label(r) -> str:
 ROW_ORDER = ("MVDT-SI faithful", "MVDT-SI improved", "GMV", "Pyramid", "STOD", "SISS", "tetra3rs", "cedar")
 
 
-def _order(label: str) -> tuple:
+def row_order(label: str) -> tuple:
+    """Sort key of a row label: the families of ``ROW_ORDER`` in that order, then the label."""
     for i, p in enumerate(ROW_ORDER):
         if label.startswith(p):
             return (i, label)
@@ -113,7 +114,7 @@ def markdown_fov(df, fov: float) -> str:
         text += f"\n## {protocol} protocol\n\n### Clean maps (σ = φ = 0)\n\n"
         clean = p[(p["sigma"] == 0) & (p["phi"] == 0)]
         rows = []
-        for _, r in sorted(clean.iterrows(), key=lambda kv: _order(kv[1]["label"])):
+        for _, r in sorted(clean.iterrows(), key=lambda kv: row_order(kv[1]["label"])):
             rows.append(
                 [
                     r["label"],
@@ -145,7 +146,7 @@ def markdown_fov(df, fov: float) -> str:
         )
         header = ["algorithm", "maps"] + [f"σ={a} φ={b}" for a, b in cells]
         rows, rows2 = [], []
-        for label in sorted(p["label"].unique(), key=_order):
+        for label in sorted(p["label"].unique(), key=row_order):
             g = p[p["label"] == label]
             by = {(int(r["sigma"]), int(r["phi"])): r for _, r in g.iterrows()}
             nm = ", ".join(str(int(v)) for v in sorted(g["n_maps"].unique()))
@@ -220,7 +221,7 @@ def plot(df, path: Path) -> Path:
         2 * len(prots), ncols, figsize=(4.4 * ncols, 3.3 * 2 * len(prots) + 1.6), squeeze=False,
         gridspec_kw={"height_ratios": [1, 1.15] * len(prots)},
     )
-    labels = sorted(df["label"].unique(), key=_order)
+    labels = sorted(df["label"].unique(), key=row_order)
     colours = {lab: COLOURS[i % len(COLOURS)] for i, lab in enumerate(labels)}
     markers = {lab: MARKERS[i % len(MARKERS)] for i, lab in enumerate(labels)}
     cols = ["acc", "lo", "hi"]
@@ -268,7 +269,7 @@ def plot(df, path: Path) -> Path:
                     if 2 * j + k == 0:
                         ax.set_ylabel(f"{protocol}: star accuracy %" + (" (zoom)" if row else ""), fontsize=8)
     handles, names = legend_entries(axes)
-    order = sorted(range(len(names)), key=lambda t: _order(names[t]))
+    order = sorted(range(len(names)), key=lambda t: row_order(names[t]))
     handles, names = [handles[t] for t in order], [names[t] for t in order]
     ncol = 4
     fig.legend(handles, names, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
