@@ -461,8 +461,9 @@ def _run_cells(s: SweepSettings, todo, names, label) -> dict:
 
     import mvdt_jax as mj
 
-    # MVDTConfig fields, plus DATABASE_OPTIONS (passed to build_database instead)
-    allowed = sorted(({f.name for f in dataclasses.fields(mj.MVDTConfig)} - {"lam"}) | set(DATABASE_OPTIONS))
+    # MVDTConfig and RunOptions fields, plus DATABASE_OPTIONS (passed to build_database instead)
+    allowed = sorted(({f.name for f in dataclasses.fields(mj.MVDTConfig)} - {"lam"}) | set(DATABASE_OPTIONS)
+                     | set(mj.config.RUN_FIELDS))
     unknown = sorted(set(s.options) - set(allowed))
     if unknown:
         raise ConfigError(f"invalid algorithm.options key(s) {', '.join(unknown)}: allowed keys are "

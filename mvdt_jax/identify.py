@@ -25,8 +25,7 @@ Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, tr
 from __future__ import annotations
 
 import math
-import warnings
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from functools import partial
 from typing import NamedTuple
 
@@ -36,19 +35,24 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from .attitude import fit_attitude_one, project_catalog
+from .config import (  # noqa: F401  (re-exported: the public names of the configuration)
+    IMPROVED,
+    MATCHERS,
+    MODES,
+    REFERENCE_RULES,
+    RUN_DEFAULTS,
+    SVST_SI,
+    MVDTConfig,
+    RunOptions,
+    make_config,
+    split_options,
+)
 from .database import GuideDatabase
 from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle, nearest_neighbours
 from .geometry import sky_cell_jnp, standardise_jnp
+from .parity import MIRROR_FLIP, PARITIES, choose_parity, mark_mirrored, resolve_parity  # noqa: F401
+from .points import check_points, pad_batch, trim_batch  # noqa: F401
 
-MODES = ("faithful", "improved")
-# Parity of a point list (SPEC "Parity"): "physical" is a camera image as an image library reads it
-# (x to the right, rows growing downwards, looking out along the boresight) -- a proper rotation of the
-# sky, taken as it is; "mirrored" is its mirror image (the contest2019 maps), flipped once on input;
-# "auto" tries both and keeps, per map, the one that verifies (``Identification.mirrored`` says which).
-PARITIES = ("physical", "mirrored", "auto")
-MIRROR_FLIP = np.array([1.0, -1.0], np.float32)
-MATCHERS = ("window", "brute")
-REFERENCE_RULES = ("random", "centre", "brightest")
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
 # the camera fit frees the optical centre only with this many labelled stars: with fewer (a first fit
 # from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
@@ -115,101 +119,6 @@ class Identification(NamedTuple):
     rms_arcsec: jax.Array
     residual_arcsec: jax.Array
     mirrored: jax.Array
-
-
-@dataclass(frozen=True)
-class MVDTConfig:
-    """Static configuration (hashable: one compilation per distinct value).
-
-    lam: reference stars per map (None = all N); views: 1 or 2; triangles: 1 or 2 per view;
-    matcher: "window" or "brute"; window: candidates per window search; box: verification box side
-    in standardised units; strip: guide neighbours tested per point in verification (0 = all M);
-    reference: "random" (faithful), "centre" or "brightest" (needs ``flux``); chunk: maps vectorised at
-    once; buckets: kernels for maps of different sizes (:func:`size_buckets`; 1 = every map at the
-    batch's padded size).
-    Improved-mode switches: n_cand: guide candidates kept per view (top-k of eq. 6); verify_top: verify
-    only the hypotheses with the smallest s (0 = all); one_to_one: one point per catalog star; refine:
-    camera fit + relabel against the catalog stars in the field (refine_rounds times); fit_centre /
-    known_centre: the camera's optical centre fitted or given; reject: report a map unidentified when
-    fewer than min_matches stars or an RMS above max_rms_arcsec remain; match_k, match_floor_arcsec,
-    match_cap_arcsec: the relabel radius clip(match_k * rms, floor, cap); skip: also match every view
-    against the guide stars' one-missing-neighbour views (``database.SKIP_PATTERNS``), skip_window
-    candidates per search, for references whose catalog neighbour lies outside the map or is missing;
-    max_focal_error: with ``identify(..., focal=f)``, reject a solution whose fitted focal length is
-    off ``f`` by more than this fraction.
-    """
-
-    lam: int | None = None
-    views: int = 2
-    triangles: int = 2
-    matcher: str = "window"
-    window: int = 128
-    box: float = 0.1
-    strip: int = 8
-    reference: str = "random"
-    chunk: int = 16  # maps per vmap: the fastest faithful width with size buckets (docs/ALGORITHM.md §11)
-    n_cand: int = 1
-    verify_top: int = 0
-    one_to_one: bool = False
-    refine: bool = False
-    refine_rounds: int = 2
-    fit_centre: bool = True
-    reject: bool = False
-    min_matches: int = 5  # a wrong hypothesis fits 4 points within max_rms_arcsec far too often
-    max_rms_arcsec: float = 120.0
-    match_k: float = 4.0
-    match_floor_arcsec: float = 20.0
-    match_cap_arcsec: float = 300.0
-    skip: bool = False
-    skip_window: int = 256
-    max_focal_error: float = 0.05
-    known_centre: bool = False  # set by identify() when an optical centre is given
-    buckets: int = 3  # hypothesis kernels by padded size (size_buckets); each is one more to compile
-
-    def validate(self):
-        if self.lam is not None and (isinstance(self.lam, bool) or not isinstance(self.lam, int | np.integer)
-                                     or self.lam < 1):
-            raise ValueError(f"lam must be None (λ=N) or an integer >= 1, got {self.lam!r}")
-        if self.views not in (1, 2):
-            raise ValueError(f"views must be 1 or 2, got {self.views!r}")
-        if self.triangles not in (1, 2):
-            raise ValueError(f"triangles must be 1 or 2, got {self.triangles!r}")
-        if self.matcher not in MATCHERS:
-            raise ValueError(f"matcher must be one of {MATCHERS}, got {self.matcher!r}")
-        if not isinstance(self.window, int | np.integer) or self.window < 1:
-            raise ValueError(f"window must be an integer >= 1, got {self.window!r}")
-        if not isinstance(self.strip, int | np.integer) or self.strip < 0:
-            raise ValueError(f"strip must be an integer >= 0, got {self.strip!r}")
-        if not (np.isfinite(self.box) and self.box > 0):
-            raise ValueError(f"box must be > 0, got {self.box!r}")
-        if self.reference not in REFERENCE_RULES:
-            raise ValueError(f"reference must be one of {REFERENCE_RULES}, got {self.reference!r}")
-        for name in ("chunk", "n_cand", "refine_rounds", "min_matches", "skip_window", "buckets"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        if isinstance(self.verify_top, bool) or not isinstance(self.verify_top, int | np.integer) \
-                or self.verify_top < 0:
-            raise ValueError(f"verify_top must be an integer >= 0, got {self.verify_top!r}")
-        for name in ("max_rms_arcsec", "match_k", "match_floor_arcsec", "match_cap_arcsec",
-                     "max_focal_error"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a number > 0, got {v!r}")
-        return self
-
-
-IMPROVED = dict(reference="centre", n_cand=3, one_to_one=True, refine=True, reject=True, skip=True,
-                verify_top=64, chunk=64, buckets=2)
-"""The switches that make ``mode="improved"`` (each can be turned off for an ablation). ``chunk`` and
-``buckets`` are not switches: ``chunk=64`` is the width the improved results were made with (another
-width can change labels in rare maps: float rounding of the camera fit across vectorisation widths),
-and ``buckets=2`` because improved mode's hypothesis kernel is the larger to compile: a third bucket
-gives the same labels a little faster but makes the first call markedly longer (measurements:
-docs/ALGORITHM.md §11)."""
-
-SVST_SI = MVDTConfig(lam=1, views=1, triangles=1)
-"""The paper's single-view single-triangle baseline: triangle {M0, M1, M2} of one random reference."""
 
 
 def _feature_columns(triangles: int):
@@ -555,8 +464,8 @@ def hypothesis_sub_chunk(s: int, chunk: int) -> int:
     return math.gcd(chunk, 1 << (m.bit_length() - 1))  # a divisor of chunk
 
 
-def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, flux=None):
-    """Identify ``[B, N]`` maps in chunks of ``cfg.chunk`` (``B`` a multiple of it, or below it);
+def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, flux=None):
+    """Identify ``[B, N]`` maps in chunks of ``run.chunk`` (``B`` a multiple of it, or below it);
     ``flux [B, N]`` (brightness, larger = brighter) ranks the references of ``reference="brightest"``.
 
     Every cost of a map grows with its padded size ``N`` (``N`` references, each verified against
@@ -571,7 +480,7 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, flux=None):
     end. Batches with fewer than ``BUCKET_MIN_CHUNKS * buckets`` chunks per device use one kernel,
     unless they hold ``BUCKET_MIN_MAPS`` maps and at least ``buckets`` chunks."""
     b, n = xy.shape[:2]
-    chunk = min(cfg.chunk, b)
+    chunk = min(run.chunk, b)
     one = partial(_identify_one, db=db, cfg=cfg)
     if cfg.reference == "brightest" and cfg.lam is not None and cfg.lam < n:
         # brightest first: the flux scaled into [-1, 0] per map, so invalid points (2.0) stay last
@@ -583,8 +492,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, flux=None):
         draws = jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
     # each bucket's kernel costs a compile; it pays only with several chunks per bucket to run
     n_chunks = b // chunk
-    use = n_chunks >= BUCKET_MIN_CHUNKS * cfg.buckets or (b >= BUCKET_MIN_MAPS and n_chunks >= cfg.buckets)
-    sizes = size_buckets(n, cfg.buckets) if use else (n,)
+    use = n_chunks >= BUCKET_MIN_CHUNKS * run.buckets or (b >= BUCKET_MIN_MAPS and n_chunks >= run.buckets)
+    sizes = size_buckets(n, run.buckets) if use else (n,)
     if len(sizes) == 1:
         return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
     point_order = jnp.argsort(~valid, axis=1, stable=True)  # [B, N]: valid points first, order kept
@@ -630,17 +539,17 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, flux=None):
     return jax.tree_util.tree_map(lambda a: a[inverse], res)
 
 
-@partial(jax.jit, static_argnames=("cfg", "n_devices"))
-def _identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, n_devices: int = 1):
+@partial(jax.jit, static_argnames=("cfg", "run", "n_devices"))
+def _identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, run: RunOptions, n_devices: int = 1):
     global _trace_count
     _trace_count += 1
     if n_devices <= 1:
-        return _map_chunks(db, xy, valid, keys, centres, cfg, flux)
+        return _map_chunks(db, xy, valid, keys, centres, cfg, run, flux)
     # the batch axis is split over the devices; the database is replicated
     mesh = Mesh(np.array(jax.devices()[:n_devices]), ("maps",))
     spec = PartitionSpec("maps")
     def per_device(db, xy, valid, keys, centres, flux):
-        return _map_chunks(db, xy, valid, keys, centres, cfg, flux)
+        return _map_chunks(db, xy, valid, keys, centres, cfg, run, flux)
 
     fn = jax.shard_map(per_device, mesh=mesh,
                        in_specs=(PartitionSpec(), spec, spec, spec, spec, spec), out_specs=spec,
@@ -648,54 +557,10 @@ def _identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, n_devic
     return fn(db, xy, valid, keys, centres, flux)
 
 
-def check_points(xy, valid=None):
-    """Validate and normalise input points on the host.
-
-    Returns ``(xy [B, N, 2] float32, valid [B, N] bool, single_map)``; raises ``ValueError`` for a
-    wrong shape, a non-boolean mask, or a non-finite valid point (invalid points are zeroed)."""
-    xy = np.asarray(xy)
-    if xy.dtype == object or not (np.issubdtype(xy.dtype, np.number)):
-        raise ValueError(f"xy must be a numeric array, got dtype {xy.dtype}")
-    single = xy.ndim == 2
-    if single:
-        xy = xy[None]
-    if xy.ndim != 3 or xy.shape[-1] != 2:
-        raise ValueError(f"xy must have shape [N, 2] or [B, N, 2], got {tuple(np.shape(xy))}")
-    if valid is None:
-        valid = np.ones(xy.shape[:2], dtype=bool)
-    else:
-        valid = np.asarray(valid)
-        if single and valid.ndim == 1:
-            valid = valid[None]
-        if valid.shape != xy.shape[:2]:
-            raise ValueError(f"valid must have shape {xy.shape[:2]} to match xy, got {valid.shape}")
-        if valid.dtype != bool:
-            if not np.issubdtype(valid.dtype, np.integer) or not np.isin(valid, (0, 1)).all():
-                raise ValueError(f"valid must be a boolean mask, got dtype {valid.dtype}")
-            valid = valid.astype(bool)
-    xy = xy.astype(np.float32)
-    bad = valid & ~np.all(np.isfinite(xy), axis=-1)
-    if bad.any():
-        b, i = np.argwhere(bad)[0]
-        raise ValueError(f"xy holds {int(bad.sum())} non-finite valid point(s), first at map {b}, point {i}")
-    xy = np.where(valid[..., None], xy, 0.0).astype(np.float32)
-    return xy, valid, single
-
-
-def make_config(lam=None, mode="faithful", **overrides) -> MVDTConfig:
-    """The :class:`MVDTConfig` of a mode with overrides (``matcher``, ``window``, ``views`` ...)."""
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    cfg = MVDTConfig(lam=None if lam is None else lam)
-    if mode == "improved":
-        cfg = replace(cfg, **IMPROVED)
-    return replace(cfg, **overrides).validate()
-
-
 def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: str = "faithful", key=None,
              *, parity: str = "physical", config: MVDTConfig | None = None, check: bool = True,
              devices: int | None = None, optical_centre=None, focal=None, flux=None,
-             y_down: bool | None = None, **overrides) -> Identification:
+             run: RunOptions | None = None, y_down: bool | None = None, **overrides) -> Identification:
     """Identify star maps with MVDT-SI.
 
     Args:
@@ -728,16 +593,24 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
             detection's flux). Used by ``reference="brightest"`` only (required there): the ``lam``
             brightest points are the references. Other configurations ignore it.
         devices: how many local devices share the batch axis (default: all; the batch is padded
-            with empty maps to a multiple of it). Results do not depend on it.
-        **overrides: fields of :class:`MVDTConfig` (``matcher="brute"``, ``window=64``, ...).
+            with empty maps to a multiple of it). Results do not depend on it. Same as ``run.devices``.
+        run: :class:`RunOptions` (chunk width, size buckets, devices; default: the mode's
+            :data:`RUN_DEFAULTS`).
+        **overrides: fields of :class:`MVDTConfig` (``matcher="brute"``, ``window=64``, ...) or of
+            :class:`RunOptions` (``chunk=4``, ``buckets=1``).
     Returns:
         :class:`Identification`; fewer than 4 valid points give all -1.
     """
+    overrides, run_overrides = split_options(overrides)
     cfg = replace(config, **overrides) if config is not None else make_config(lam, mode, **overrides)
     cfg = cfg.validate()
+    run = replace(run or RunOptions(), **run_overrides)
+    if devices is not None:
+        run = replace(run, devices=devices)
+    run = run.resolved(mode)
     parity = resolve_parity(parity, y_down)
     if parity == "auto":
-        both = [identify(db, xy, valid, config=cfg, key=key, parity=p, check=check, devices=devices,
+        both = [identify(db, xy, valid, config=cfg, key=key, parity=p, check=check, run=run,
                          optical_centre=optical_centre, focal=focal, flux=flux)
                 for p in ("physical", "mirrored")]
         return choose_parity(*both)
@@ -773,7 +646,7 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
         raise ValueError("reference='brightest' needs flux= (the brightness of each point)")
     if n == 0 or b == 0:  # nothing to identify: run one empty padded map for the output structure
         res = identify(db, np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), bool), config=cfg, check=False,
-                       devices=1, parity=parity, flux=np.zeros((1, 1), np.float32))
+                       run=replace(run, devices=1), parity=parity, flux=np.zeros((1, 1), np.float32))
         res = jax.tree_util.tree_map(lambda a: jnp.repeat(a, b, axis=0), res)
         res = res._replace(labels=res.labels[:, :n], residual_arcsec=res.residual_arcsec[:, :n])
         return jax.tree_util.tree_map(lambda a: a[0], res) if single else res
@@ -789,79 +662,25 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
     elif isinstance(key, int | np.integer):
         key = jax.random.PRNGKey(int(key))
     keys = jax.random.split(key, b)
-    n_dev = jax.local_device_count() if devices is None else int(devices)
+    n_dev = jax.local_device_count() if run.devices is None else int(run.devices)
     if not 1 <= n_dev <= jax.local_device_count():
-        raise ValueError(f"devices must be in 1..{jax.local_device_count()}, got {devices!r}")
+        raise ValueError(f"devices must be in 1..{jax.local_device_count()}, got {run.devices!r}")
     n_dev = min(n_dev, b)
     # pad the batch with empty maps so that it splits evenly over the devices and, per device, into
     # whole chunks: lax.map compiles a second copy of the kernel for a remainder chunk
     per_dev = -(-b // n_dev)
-    if per_dev > cfg.chunk:
-        per_dev = -(-per_dev // cfg.chunk) * cfg.chunk
+    if per_dev > run.chunk:
+        per_dev = -(-per_dev // run.chunk) * run.chunk
     pad = per_dev * n_dev - b
     xy, valid = jnp.asarray(xy), jnp.asarray(valid)
     if pad:
-        xy, valid, keys = _pad_batch(xy, valid, keys, pad)
+        xy, valid, keys = pad_batch(xy, valid, keys, pad)
         centres = np.concatenate([centres, np.zeros((pad, 3), np.float32)])
         flux = np.concatenate([flux, np.zeros((pad, n), np.float32)])
     res = _identify_batch(db, xy, valid, keys, jnp.asarray(centres), jnp.asarray(flux), cfg,
-                          n_devices=n_dev)
+                          replace(run, devices=None), n_devices=n_dev)
     if mirrored:  # the kernel solved the flipped frame: its centre back in input coordinates
-        res = _mark_mirrored(res)
+        res = mark_mirrored(res)
     if pad or single:
-        res = _trim_batch(res, b, single)
+        res = trim_batch(res, b, single)
     return res
-
-
-def resolve_parity(parity: str, y_down: bool | None = None) -> str:
-    """The parity to use: ``parity`` checked, or the deprecated ``y_down`` mapped onto it."""
-    if y_down is not None:
-        warnings.warn("identify(y_down=...) is deprecated: y_down=True mirrored the frame, which is right "
-                      "for the contest2019 maps only (camera images are physical, SPEC 'Parity'); pass "
-                      "parity='mirrored' or parity='physical'", FutureWarning, stacklevel=3)
-        parity = "mirrored" if y_down else "physical"
-    if parity not in PARITIES:
-        raise ValueError(f"parity must be one of {', '.join(PARITIES)}, got {parity!r}")
-    return parity
-
-
-@jax.jit
-def _mark_mirrored(res: Identification) -> Identification:
-    return res._replace(centre_xy=res.centre_xy * jnp.asarray(MIRROR_FLIP),
-                        mirrored=jnp.ones_like(res.mirrored))
-
-
-@jax.jit
-def choose_parity(physical: Identification, mirrored: Identification) -> Identification:
-    """Per map, the better of a physical and a mirrored identification of the same points: the one
-    identified (improved mode's tests passed, or any label in faithful mode), then the one with more
-    labelled points, then the smaller fit residual; the physical one on a tie. Shapes as
-    :class:`Identification` (``[B, ...]`` or one map)."""
-    p_rms = jnp.where(jnp.isfinite(physical.rms_arcsec), physical.rms_arcsec, jnp.inf)
-    m_rms = jnp.where(jnp.isfinite(mirrored.rms_arcsec), mirrored.rms_arcsec, jnp.inf)
-    better = ((mirrored.identified & ~physical.identified)
-              | ((mirrored.identified == physical.identified)
-                 & ((mirrored.n_matched > physical.n_matched)
-                    | ((mirrored.n_matched == physical.n_matched) & (m_rms < p_rms)))))
-
-    def pick(p, m):
-        sel = better.reshape(better.shape + (1,) * (p.ndim - better.ndim))
-        return jnp.where(sel, m, p)
-    return jax.tree_util.tree_map(pick, physical, mirrored)
-
-
-# padding and trimming as one small compiled program each: done eagerly, each of their 3 + 18 array
-# operations would be compiled anew for every new batch size (docs/ALGORITHM.md §11)
-@partial(jax.jit, static_argnames=("pad",))
-def _pad_batch(xy, valid, keys, pad: int):
-    """``pad`` empty maps appended: ``xy [B, N, 2]``, ``valid [B, N]``, ``keys [B, ...]`` (the first
-    key repeated: empty maps draw nothing)."""
-    return (jnp.concatenate([xy, jnp.zeros((pad,) + xy.shape[1:], xy.dtype)]),
-            jnp.concatenate([valid, jnp.zeros((pad,) + valid.shape[1:], bool)]),
-            jnp.concatenate([keys, jnp.broadcast_to(keys[:1], (pad,) + keys.shape[1:])]))
-
-
-@partial(jax.jit, static_argnames=("b", "single"))
-def _trim_batch(res, b: int, single: bool):
-    """The first ``b`` maps of every field (the padding dropped); ``single``: the one map's fields."""
-    return jax.tree_util.tree_map(lambda a: a[0] if single else a[:b], res)

@@ -98,33 +98,35 @@ def _cond_branch_counts(jaxpr) -> list:
 def test_small_batches_use_one_kernel(db12, ragged):
     """Below BUCKET_MIN_CHUNKS chunks per bucket the extra compiles would not pay: one branch."""
     xy, valid = ragged
-    cfg = idm.make_config(None, "faithful", buckets=3, chunk=4)
-    n_chunks = idm.BUCKET_MIN_CHUNKS * cfg.buckets
+    cfg = idm.make_config(None, "faithful")
+    run = idm.RunOptions(chunk=4, buckets=3)
+    n_chunks = idm.BUCKET_MIN_CHUNKS * run.buckets
 
     def counts(b):
         return _cond_branch_counts(jax.make_jaxpr(lambda x, v: idm._map_chunks(
-            db12, x, v, jax.random.split(jax.random.PRNGKey(0), b), jax.numpy.zeros((b, 3)), cfg))(
+            db12, x, v, jax.random.split(jax.random.PRNGKey(0), b), jax.numpy.zeros((b, 3)), cfg, run))(
             xy[:b], valid[:b]))
 
-    assert 3 not in counts(cfg.chunk * (n_chunks - 1))
-    assert 3 in counts(cfg.chunk * n_chunks)  # the switch over the three size buckets
+    assert 3 not in counts(run.chunk * (n_chunks - 1))
+    assert 3 in counts(run.chunk * n_chunks)  # the switch over the three size buckets
 
 
 def test_large_batches_of_few_big_chunks_use_buckets(db12, ragged):
     """BUCKET_MIN_MAPS maps in as few as ``buckets`` chunks (improved mode's 64-map chunks) bucket,
     far below ``BUCKET_MIN_CHUNKS * buckets`` chunks; fewer chunks than buckets do not."""
-    cfg = idm.make_config(None, "improved", buckets=3)  # a 3-way switch: no other cond has 3 branches
-    b = cfg.chunk * cfg.buckets
-    assert idm.BUCKET_MIN_MAPS <= b < cfg.chunk * idm.BUCKET_MIN_CHUNKS * cfg.buckets
+    cfg = idm.make_config(None, "improved")
+    run = idm.RunOptions(buckets=3).resolved("improved")  # a 3-way switch: no other cond has 3 branches
+    b = run.chunk * run.buckets
+    assert idm.BUCKET_MIN_MAPS <= b < run.chunk * idm.BUCKET_MIN_CHUNKS * run.buckets
     xy, valid = (np.tile(a, (-(-b // len(a)),) + (1,) * (a.ndim - 1)) for a in ragged)
 
     def counts(m):
         return _cond_branch_counts(jax.make_jaxpr(lambda x, v: idm._map_chunks(
-            db12, x, v, jax.random.split(jax.random.PRNGKey(0), m), jax.numpy.zeros((m, 3)), cfg))(
+            db12, x, v, jax.random.split(jax.random.PRNGKey(0), m), jax.numpy.zeros((m, 3)), cfg, run))(
             xy[:m], valid[:m]))
 
     assert 3 in counts(b)
-    assert 3 not in counts(b - cfg.chunk)
+    assert 3 not in counts(b - run.chunk)
 
 
 def test_sum_ordered_tables(db12):

@@ -257,6 +257,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     n = xy_np.shape[1]
     idm = importlib.import_module("mvdt_jax.identify")
     cfg_m = idm.make_config(None, mode)
+    run_m = idm.RunOptions().resolved(mode)
     n_refs = n
     v_ = cfg_m.views
     k = db.n_stars
@@ -284,7 +285,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
             else ""
         )
         + (f", the {cfg_m.verify_top} best verified" if getattr(cfg_m, "verify_top", 0) else "")
-        + f", W = {cfg_m.window}, M = {db.capacity}, T = {cfg_m.strip}, K = {k}, chunk = {cfg_m.chunk}"
+        + f", W = {cfg_m.window}, M = {db.capacity}, T = {cfg_m.strip}, K = {k}, chunk = {run_m.chunk}"
         + ", `buckets=1` (every map at the padded size; the default size buckets run the same kernels on "
         "smaller paddings)" + (f", relabel rounds {cfg_m.refine_rounds}" if cfg_m.refine else "")
     )
@@ -303,7 +304,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     stage_t, stage_n, costs = {}, {}, {}
     common = dict(fov=fov, protocol="sensor", mode=mode, lam=None, batch=b, n_max=n)
     fns = stage_functions(db, cfg_m, n_refs)
-    chunk = min(cfg_m.chunk, b)
+    chunk = min(run_m.chunk, b)
 
     def batched(f):
         return jax.jit(lambda db, *args: jax.lax.map(lambda a: f(db, *a), args, batch_size=chunk))
