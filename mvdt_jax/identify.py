@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from . import reasons
 from .attitude import fit_attitude_one, project_catalog
 from .config import (  # noqa: F401  (re-exported: the public names of the configuration)
     IMPROVED,
@@ -95,6 +96,8 @@ class Identification(NamedTuple):
     boresight and the angle from east to the camera X axis), focal ``[B]`` (input units per radian),
     centre_xy ``[B, 2]`` (the image point of the boresight, in the input coordinates), rms_arcsec
     ``[B]`` and residual_arcsec ``[B, N]`` (NaN on unlabelled points);
+    reason ``[B] int32``: why the map was or was not identified (:mod:`mvdt_jax.reasons`: 0 identified,
+    1 no hypothesis, 2 too few matches, 3 residual, 4 plate scale);
     mirrored ``[B] bool``: the solution is of the mirror image of the input (``parity="mirrored"``, or
     what ``parity="auto"`` kept). Its attitude is then that of a camera whose image, mirrored, is
     the input: a physical camera cannot have taken such a frame, so never report it as one's pointing.
@@ -118,6 +121,7 @@ class Identification(NamedTuple):
     centre_xy: jax.Array
     rms_arcsec: jax.Array
     residual_arcsec: jax.Array
+    reason: jax.Array
     mirrored: jax.Array
 
 
@@ -408,10 +412,16 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
         lab, att = jax.lax.fori_loop(0, cfg.refine_rounds, round_, (lab, att))
     n_lab = jnp.sum(lab >= 0)
     accepted = hyp["found"]
+    # the first test failed, in the order they run (reasons.py); NO_HYPOTHESIS wins over all of them
+    reason = jnp.where(n_lab > 0, reasons.IDENTIFIED, reasons.TOO_FEW_MATCHES)
     if cfg.reject:
-        accepted = accepted & att.ok & (n_lab >= cfg.min_matches) & (att.rms_arcsec <= cfg.max_rms_arcsec)
-        focal_ok = jnp.abs(att.focal - focal0) <= cfg.max_focal_error * focal0
-        accepted = accepted & ((focal0 <= 0) | focal_ok)
+        enough = att.ok & (n_lab >= cfg.min_matches)
+        rms_ok = att.rms_arcsec <= cfg.max_rms_arcsec
+        focal_ok = (focal0 <= 0) | (jnp.abs(att.focal - focal0) <= cfg.max_focal_error * focal0)
+        accepted = accepted & enough & rms_ok & focal_ok
+        reason = jnp.select([~enough, ~rms_ok, ~focal_ok], [reasons.TOO_FEW_MATCHES, reasons.RESIDUAL,
+                                                            reasons.PLATE_SCALE], reason)
+    reason = jnp.where(hyp["found"], reason, reasons.NO_HYPOTHESIS)
     lab = jnp.where(accepted, lab, -1)
     out = jnp.where(lab >= 0, db.ids[jnp.maximum(lab, 0)], -1).astype(jnp.int32)
     solved = accepted & att.ok
@@ -435,6 +445,7 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
         centre_xy=jnp.where(solved, att.centre_xy, nan),
         rms_arcsec=jnp.where(solved, att.rms_arcsec, nan),
         residual_arcsec=jnp.where(solved & (out >= 0), att.residual_arcsec, nan),
+        reason=reason.astype(jnp.int32),
         mirrored=jnp.bool_(False),
     )
 
