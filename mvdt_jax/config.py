@@ -128,6 +128,7 @@ class RunOptions:
 
     def resolved(self, mode: str) -> RunOptions:
         """These options with the mode's chunk and buckets filled in (``devices`` as given)."""
+        self.validate()
         d = RUN_DEFAULTS["improved" if mode == "improved" else "faithful"]
         return replace(self, chunk=d.chunk if self.chunk is None else int(self.chunk),
                        buckets=d.buckets if self.buckets is None else int(self.buckets)).validate()
