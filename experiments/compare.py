@@ -34,10 +34,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import hydra
+import jax
+import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from experiments import compare_tables, records
 from experiments.compare_tables import write_outputs  # noqa: F401  (the app's outputs)
+from mvdt_jax import solvers
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,49 +68,14 @@ log = logging.getLogger("compare")
 
 @dataclass(frozen=True)
 class Algo:
-    id: str
+    id: str  # the key of mvdt_jax.solvers.SOLVERS
     name: str  # the record's "algorithm"
-    kind: str  # mvdt | baseline | peer
+    kind: str  # mvdt | baseline | peer: what the protocol tells it (Runner.camera_for)
     mode: str | None = None
-    module: str | None = None  # baseline module / peer adapter under mvdt_jax
-    builder: str | None = None
-    peer: str | None = None  # name for peer_available
 
 
-ALGORITHMS = {
-    "mvdt_faithful": Algo("mvdt_faithful", "MVDT-SI", "mvdt", mode="faithful"),
-    "mvdt_improved": Algo("mvdt_improved", "MVDT-SI", "mvdt", mode="improved"),
-    "gmv": Algo("gmv", "GMV", "baseline", module="mvdt_jax.baselines.gmv", builder="build_gmv_database"),
-    "pyramid": Algo(
-        "pyramid",
-        "Pyramid",
-        "baseline",
-        module="mvdt_jax.baselines.pyramid",
-        builder="build_pyramid_database",
-    ),
-    "stod": Algo(
-        "stod", "STOD (approx.)", "baseline", module="mvdt_jax.baselines.stod", builder="build_stod_database"
-    ),
-    "siss": Algo(
-        "siss", "SISS (approx.)", "baseline", module="mvdt_jax.baselines.siss", builder="build_siss_database"
-    ),
-    "tetra3rs": Algo(
-        "tetra3rs",
-        "tetra3rs",
-        "peer",
-        module="mvdt_jax.peers.tetra3rs_adapter",
-        builder="build_tetra3rs_database",
-        peer="tetra3rs",
-    ),
-    "cedar": Algo(
-        "cedar",
-        "cedar-solve",
-        "peer",
-        module="mvdt_jax.peers.cedar_adapter",
-        builder="build_cedar_database",
-        peer="cedar-solve",
-    ),
-}
+# the solvers compared (mvdt_jax.solvers.SOLVERS; SVST-SI is the sweep's)
+ALGORITHMS = {k: Algo(k, e.name, e.family, e.mode) for k, e in solvers.SOLVERS.items() if k != "svst_si"}
 
 
 class CompareError(ValueError):
@@ -274,105 +242,65 @@ def record_name(algo: Algo, protocol, catalog, fov, sigma, phi, n_maps, seed, or
 
 
 class Runner:
-    """One algorithm on one (protocol, FOV): its database, storage and the identify call."""
+    """One algorithm on one (protocol, FOV): its solver (``mvdt_jax.solvers``), with its database, and
+    what the protocol tells it of the camera."""
 
     def __init__(self, algo: Algo, cat, mdb, protocol: str, fov: float, batch_size: int, seed: int,
                  camera=None):
-        import importlib
-
         self.algo, self.protocol, self.fov, self.bs, self.seed = algo, protocol, fov, batch_size, seed
-        self.mdb = mdb
         self.camera = camera  # protocol="camera": the CameraModel the frames came from
         t0 = time.perf_counter()
-        if algo.kind == "mvdt":
-            self.db = mdb
-            self.db_bytes = mdb.nbytes("matching")
-        else:
-            self.mod = importlib.import_module(algo.module)
-            self.db = getattr(self.mod, algo.builder)(cat, fov)
-            self.db_bytes = int(self.db.nbytes())
+        self.solver = solvers.make_solver(algo.id, cat, fov, database=mdb if algo.kind == "mvdt" else None)
+        self.db_bytes = self.solver.database_bytes
         self.build_s = time.perf_counter() - t0
-
-    def scale_kwargs(self, info, sl):
-        import numpy as np
-
-        if self.protocol == "paper":
-            return {"scale": np.asarray(info["scale"])[sl]}
-        return {"f_px": np.asarray(info["f_px"])[sl], **self.frame_size()}
 
     def frame_size(self) -> dict:
         if self.camera is None:
-            return {"width_px": SENSOR_WIDTH_PX}
+            return {"width_px": SENSOR_WIDTH_PX, "height_px": SENSOR_WIDTH_PX}
         return {"width_px": self.camera.width_px, "height_px": self.camera.height_px}
+
+    def camera_for(self, info, parity, sl) -> solvers.MapCamera:
+        """What the protocol tells this algorithm of the maps ``sl``: baselines the true geometry (the
+        paper's scale or the focal length); MVDT-SI the optical centre of pixel frames, as the sweep
+        does, and on camera frames improved mode also the focal length (camera_cells.py); peers the
+        frame size."""
+        if self.protocol == "paper":
+            if self.algo.kind == "baseline":
+                return solvers.MapCamera(parity=parity, scale=np.asarray(info["scale"])[sl])
+            return solvers.MapCamera(parity=parity)
+        frame = self.frame_size()
+        if self.algo.kind == "baseline":
+            return solvers.MapCamera(parity=parity, **frame, focal_px=np.asarray(info["f_px"])[sl])
+        if self.algo.kind == "peer":
+            return solvers.MapCamera(parity=parity, **frame)
+        centre = (frame["width_px"] / 2.0, frame["height_px"] / 2.0)
+        focal = self.camera.f_px if self.protocol == "camera" and self.algo.mode == "improved" else None
+        return solvers.MapCamera(parity=parity, **frame, centre_px=centre, focal_px=focal)
 
     def __call__(self, xy, valid, truth, info, parity, order=None):
         """Labels ``[B, N]`` for the maps; returns (labels, seconds)."""
-        import jax
-        import jax.numpy as jnp
-        import numpy as np
-
-        import mvdt_jax as mj
-
         b = xy.shape[0]
         t0 = time.perf_counter()
-        if self.algo.kind == "mvdt":
-            extra = {}
-            if self.protocol == "sensor":  # as the sweep: a real camera knows its optical axis
-                extra["optical_centre"] = (SENSOR_WIDTH_PX / 2.0, SENSOR_WIDTH_PX / 2.0)
-            elif self.protocol == "camera":  # what the sweep's camera cells give (camera_cells.py)
-                extra["optical_centre"] = (self.camera.width_px / 2.0, self.camera.height_px / 2.0)
-                if self.algo.mode == "improved":
-                    extra["focal"] = self.camera.f_px
-            bs = min(self.bs, b) if b > 1 else 1
-            out = []
-            key = jax.random.PRNGKey(self.seed)
-            for q in range(-(-b // bs)):
-                sl = slice(q * bs, (q + 1) * bs)
-                x, v = jnp.asarray(xy[sl]), jnp.asarray(valid[sl])
-                pad = bs - x.shape[0]
-                if pad:
-                    x = jnp.pad(x, ((0, pad), (0, 0), (0, 0)))
-                    v = jnp.pad(v, ((0, pad), (0, 0)))
-                res = mj.identify(
-                    self.db,
-                    x,
-                    v,
-                    lam=None,
-                    mode=self.algo.mode,
-                    key=jax.random.fold_in(key, q),
-                    parity=parity,
-                    check=False,
-                    **extra,
-                    **({"flux": jnp.pad(jnp.asarray(info["flux"][sl]), ((0, pad), (0, 0)))} if "flux" in info
-                       else {}),
-                )
-                out.append(np.asarray(jax.block_until_ready(res.labels))[: bs - pad])
-            labels = np.concatenate(out)
-        elif self.algo.kind == "baseline":
-            res = self.mod.identify(
-                self.db,
-                np.asarray(xy),
-                np.asarray(valid),
-                parity=parity,
-                **self.scale_kwargs(info, slice(None)),
-            )
-            labels = np.asarray(res.labels)
-        else:
-            res = self.mod.solve(
-                self.db,
-                np.asarray(xy),
-                np.asarray(valid),
-                **self.frame_size(),
-                parity=parity,
-                order=order,
-                truth=np.asarray(truth),
-                # camera frames carry measured fluxes: brightness comes from them, not the catalog
-                flux=np.asarray(info["flux"]) if self.camera is not None else None,
-                seed=self.seed,
-            )
-            self.last_peer = res
-            labels = np.asarray(res.labels)
-        return labels, time.perf_counter() - t0
+        # camera frames carry measured fluxes: brightness comes from them, not the catalog
+        flux = info.get("flux") if (self.algo.kind == "mvdt" or self.camera is not None) else None
+        if self.algo.kind != "mvdt":
+            solver = self.solver.with_order(order) if order else self.solver
+            maps = solvers.MapBatch(np.asarray(xy), np.asarray(valid), flux=flux, truth=np.asarray(truth),
+                                    key=self.seed)
+            self.last = solver.solve(maps, self.camera_for(info, parity, slice(None)))
+            return self.last.labels, time.perf_counter() - t0
+        # MVDT-SI in batches of one shape (one compilation), map q's random choices from fold_in(key, q)
+        bs = min(self.bs, b) if b > 1 else 1
+        out = []
+        key = jax.random.PRNGKey(self.seed)
+        for q in range(-(-b // bs)):
+            sl = slice(q * bs, (q + 1) * bs)
+            part = solvers.MapBatch(xy[sl], valid[sl], flux=None if flux is None else flux[sl],
+                                    key=jax.random.fold_in(key, q))
+            n_part = part.xy.shape[0]
+            sol = self.solver.solve(solvers.pad_to(part, bs), self.camera_for(info, parity, sl))
+            out.append(sol.labels[:n_part])
+        return np.concatenate(out), time.perf_counter() - t0
 
 
 # ----------------------------------------------------------------------------------------------
@@ -384,7 +312,6 @@ _finished = compare_tables.finished
 
 def run_compare(cfg: DictConfig) -> list[dict]:
     s = validate(cfg)
-    import jax
 
     from mvdt_jax import compile_cache
 
@@ -416,8 +343,6 @@ def run_compare(cfg: DictConfig) -> list[dict]:
 
 def _jobs(s: Settings, protocol):
     """(algo, order) pairs of a protocol, peers expanded by order and filtered by availability."""
-    from mvdt_jax.peers.common import peer_available
-
     jobs = []
     for a in s.algorithms:
         algo = ALGORITHMS[a]
@@ -426,7 +351,7 @@ def _jobs(s: Settings, protocol):
             continue
         if protocol == "paper":  # the peers need pixel frames with a known FOV
             continue
-        if not peer_available(algo.peer):
+        if not solvers.SOLVERS[algo.id].available():
             log.warning("%s is not installed here: skipped (see docs/BASELINES.md)", algo.name)
             continue
         jobs += [(algo, o) for o in s.peer_orders]
@@ -449,9 +374,6 @@ def _run_camera_block(s: Settings) -> list[dict]:
     (:func:`experiments.camera_cells.camera_frames`, the same frames for every depth and algorithm), the
     guide catalog Hipparcos to V <= depth for every algorithm's database. One record per cell."""
     import dataclasses
-
-    import jax
-    import numpy as np
 
     import mvdt_jax as mj
     from experiments import camera_cells
@@ -500,7 +422,7 @@ def _run_camera_block(s: Settings) -> list[dict]:
                 m = mj.evaluate(labels, sub[2], sub[1])
                 extra = camera_cells.camera_counts(labels, sub[2], sub[1], sub[3]["kind"])
                 if algo.kind == "peer":
-                    pr = run.last_peer
+                    pr = run.last.detail
                     extra["peer_status_counts"] = {
                         str(k): int(v) for k, v in zip(*np.unique(pr.status.astype(str), return_counts=True),
                                                        strict=True)}
@@ -529,9 +451,6 @@ def _run_camera_block(s: Settings) -> list[dict]:
 
 
 def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
-    import jax
-    import numpy as np
-
     import mvdt_jax as mj
     from experiments.sweep import library_source
 
@@ -593,7 +512,7 @@ def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
             latency = None
             extra = {}
             if algo.kind == "peer":
-                pr = run.last_peer
+                pr = run.last.detail
                 latency = float(np.median(pr.solve_ms)) / 1e3
                 extra["peer_status_counts"] = {
                     str(k): int(v)
