@@ -1,0 +1,302 @@
+"""A two-stage cascade for improved mode (issue 14): verify few hypotheses first, the full λ=N path only
+where that did not decide the map.
+
+Improved mode with ``lam=None`` makes every point a reference (``2 N`` views, each with its window and
+skip candidates) and verifies the ``verify_top`` hypotheses with the smallest feature distance. Most
+maps are decided by the hypotheses of the few references nearest the frame centre, so
+:func:`identify_cascade` runs
+
+1. **stage 1** -- improved mode with ``stage1_lam`` references (``reference="centre"``) and
+   ``stage1_verify_top`` verified hypotheses, for the whole batch;
+2. **certification** (:func:`certify`) -- a map is finished when its stage-1 result is identified and
+   safe: at least ``min_matches`` labelled stars and at least ``min_fraction`` of its valid points,
+   fit RMS at most ``max_rms_arcsec``, the fitted focal length within ``max_focal_error`` of ``focal``
+   (when given), and the labels a fixed point of one more relabel round (fit the camera to the final
+   labels, relabel: the labels must not change). The last test is what makes the stage-1 labels equal
+   the full path's: both start the same camera-fit / relabel iteration from a different correct
+   hypothesis, and where it has converged the start no longer matters; where it has not (a first fit
+   from few labels), the full path's labels are the ones reported;
+3. **stage 2** -- the undecided maps, gathered with host-side index arrays into a padded batch whose
+   size is a power of two (at least ``min_bucket``: few shapes compile, no per-map Python), run through
+   full ``lam=None`` improved mode; the results are scattered back in input order.
+
+The result is an :class:`~mvdt_jax.identify.Identification` exactly as :func:`mvdt_jax.identify` returns
+it; :func:`identify_cascade_stats` also says which stage decided each map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .attitude import ARCSEC_PER_RAD, Attitude
+from .config import REFERENCE_RULES, make_config
+from .identify import Identification, _fit, identify, relabel
+from .parity import MIRROR_FLIP
+from .points import check_points
+
+
+@dataclass(frozen=True)
+class CascadeConfig:
+    """The cascade's knobs (hashable; the algorithm itself is improved mode's :class:`MVDTConfig`).
+
+    stage1_lam: references of stage 1 (``reference=stage1_reference``, nearest the centroid first);
+    stage1_verify_top: hypotheses verified in stage 1 (those with the smallest feature distance s);
+    stage1_reference: stage 1's reference rule (``"centre"``, or ``"brightest"`` with ``flux``);
+    min_matches: a certified map has at least this many labelled stars (improved mode rejects below 5);
+    min_fraction: ... and at least this fraction of its valid points labelled;
+    max_rms_arcsec: ... and a camera fit RMS at most this (arcsec; improved mode rejects above 120);
+    max_focal_error: ... and, where ``focal`` is given, a fitted focal length within this fraction of it;
+    fixed_point: ... and labels unchanged by one more relabel round with the fitted camera (module
+    docstring);
+    refit: the fixed-point test refits the camera to the labels (one more camera fit per map) instead of
+    using the camera stage 1 reported (rebuilt from its quaternion, focal length and centre);
+    stage1_refine_rounds: stage 1's fit + relabel rounds. Full improved mode runs ``refine_rounds`` (2):
+    when stage 1 runs one round and its labels pass the fixed-point test, a second round would relabel
+    with the same camera to the same labels, so one round gives the two-round result at less cost;
+    min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it).
+    """
+
+    stage1_lam: int = 6
+    stage1_verify_top: int = 16
+    stage1_reference: str = "centre"
+    min_matches: int = 6
+    min_fraction: float = 0.0
+    max_rms_arcsec: float = 60.0
+    max_focal_error: float = 0.01
+    fixed_point: bool = True
+    refit: bool = False
+    stage1_refine_rounds: int = 1
+    min_bucket: int = 64
+
+    def validate(self) -> CascadeConfig:
+        for name in ("stage1_lam", "stage1_verify_top", "min_matches", "min_bucket", "stage1_refine_rounds"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.stage1_reference not in REFERENCE_RULES or self.stage1_reference == "random":
+            raise ValueError("stage1_reference must be 'centre' or 'brightest', "
+                             f"got {self.stage1_reference!r}")
+        if not 0.0 <= self.min_fraction <= 1.0:
+            raise ValueError(f"min_fraction must be in [0, 1], got {self.min_fraction!r}")
+        for name in ("max_rms_arcsec", "max_focal_error"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a number > 0, got {v!r}")
+        return self
+
+
+class CascadeStats(NamedTuple):
+    """Which stage decided each map (host numpy arrays, input order, ``B`` maps).
+
+    certified ``[B] bool``: stage 1's result was kept (stage 2 did not run on the map);
+    n_stage2 ``int``: maps that went to stage 2; stage2_batch ``int``: the padded stage-2 batch (0: none).
+    """
+
+    certified: np.ndarray
+    n_stage2: int
+    stage2_batch: int
+
+
+def stage2_bucket(m: int, min_bucket: int, b: int) -> int:
+    """The padded stage-2 batch for ``m`` undecided maps of a ``b``-map batch: the next power of two
+    ``>= max(m, min_bucket)``, but never more than ``b`` rounded up to ``min_bucket`` (0 when ``m == 0``)."""
+    if m <= 0:
+        return 0
+    p = max(min_bucket, 1 << (int(m) - 1).bit_length())
+    cap = -(-b // min_bucket) * min_bucket
+    return max(m, min(p, cap))
+
+
+@partial(jax.jit, static_argnames=("cc", "cfg"))
+def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: CascadeConfig, cfg):
+    """The certification mask ``[B] bool`` of a stage-1 result (see :func:`certify`)."""
+
+    def one(xy, valid, centre, focal0, r):
+        flip = jnp.where(r.mirrored, jnp.asarray(MIRROR_FLIP), 1.0)
+        pts = xy * flip
+        lab = jnp.where(r.labels >= 0, lut[jnp.maximum(r.labels, 0)], -1)  # catalog ids -> guide indices
+        n_lab = jnp.sum(lab >= 0)
+        n_valid = jnp.sum(valid)
+        ok = (r.identified & r.attitude_ok & (n_lab >= cc.min_matches)
+              & (n_lab >= cc.min_fraction * n_valid)
+              & (r.rms_arcsec <= cc.max_rms_arcsec)
+              & ((focal0 <= 0) | (jnp.abs(r.focal - focal0) <= cc.max_focal_error * focal0)))
+        if cc.fixed_point:
+            att = _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
+            again = relabel(pts, valid, att, db, cfg)
+            ok = ok & jnp.all(again == lab)
+        return ok
+
+    return jax.vmap(one)(xy, valid, centres, focal, res)
+
+
+def _attitude_of(r: Identification) -> Attitude:
+    """The camera one map's result reports, as the :class:`Attitude` :func:`relabel` reads (the frame
+    the kernel solved: a mirrored solution's centre flipped back)."""
+    x, y, z, w = (r.quaternion[i] for i in range(4))  # scalar-last
+    rot = jnp.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    ok = r.attitude_ok
+    rot = jnp.where(ok, rot, jnp.eye(3, dtype=rot.dtype))
+    focal = jnp.where(ok, r.focal, 1.0)
+    centre = jnp.where(ok, r.centre_xy * jnp.where(r.mirrored, jnp.asarray(MIRROR_FLIP), 1.0), 0.0)
+    zero = jnp.float32(0.0)
+    return Attitude(rotation=rot, quaternion=r.quaternion, ra_deg=zero, dec_deg=zero, roll_deg=zero,
+                    focal=focal, plate_scale=1.0 / focal, plate_scale_arcsec=ARCSEC_PER_RAD / focal,
+                    fov_deg=zero, centre_xy=centre, residual_arcsec=r.residual_arcsec,
+                    rms_arcsec=jnp.where(ok, r.rms_arcsec, 0.0), n_used=r.n_matched, ok=ok)
+
+
+def certify(db, xy, valid, res: Identification, cascade: CascadeConfig | None = None, *,
+            optical_centre=None, focal=None, config=None) -> np.ndarray:
+    """Which maps of a stage-1 improved-mode result ``res`` (``[B]`` fields) are finished: ``[B] bool``.
+
+    ``xy [B, N, 2]`` / ``valid [B, N]``: the points given to stage 1 (input coordinates; a mirrored
+    solution is flipped here as :func:`~mvdt_jax.identify` flipped it); ``optical_centre`` ``[2]`` or
+    ``[B, 2]`` and ``focal`` (scalar or ``[B]``, input units per radian) as given to
+    :func:`~mvdt_jax.identify`; ``config``: the improved-mode :class:`MVDTConfig` (its relabel radius and
+    camera-fit options; default improved mode). The tests are :class:`CascadeConfig`'s."""
+    cc = (cascade or CascadeConfig()).validate()
+    xy = jnp.asarray(xy, jnp.float32)
+    b = xy.shape[0]
+    cfg = config or make_config(None, "improved")
+    if optical_centre is not None:
+        centres = np.broadcast_to(np.asarray(optical_centre, np.float32), (b, 2))
+        cfg = replace(cfg, known_centre=True)
+    else:
+        centres = np.zeros((b, 2), np.float32)
+    focals = np.zeros(b, np.float32) if focal is None else np.broadcast_to(
+        np.asarray(focal, np.float32).reshape(-1), (b,))
+    return np.asarray(_certify(db, xy, jnp.asarray(valid, bool), jnp.asarray(centres), jnp.asarray(focals),
+                               _id_lookup(db), res, cc, cfg))
+
+
+_LUT_CACHE: dict = {}
+
+
+def _id_lookup(db) -> jax.Array:
+    """``[max id + 1] int32``: the guide index of each catalog id (-1: not in the database)."""
+    key = id(db.ids)
+    if key not in _LUT_CACHE:
+        ids = np.asarray(db.ids)
+        lut = np.full(int(ids.max(initial=0)) + 1, -1, np.int32)
+        lut[ids] = np.arange(ids.size, dtype=np.int32)
+        _LUT_CACHE.clear()  # one database at a time
+        _LUT_CACHE[key] = (db.ids, jnp.asarray(lut))
+    return _LUT_CACHE[key][1]
+
+
+@jax.jit
+def _gather(idx, *arrays):
+    """Rows ``idx [P]`` of every ``[B, ...]`` array; rows with ``idx < 0`` are zero (empty maps)."""
+    keep = idx >= 0
+    out = []
+    for a in arrays:
+        g = a[jnp.maximum(idx, 0)]
+        out.append(jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), g, jnp.zeros_like(g)))
+    return tuple(out)
+
+
+@jax.jit
+def _scatter(res: Identification, sub: Identification, idx) -> Identification:
+    """``res`` with rows ``idx [P]`` replaced by the rows of ``sub [P]`` (``idx < 0``: dropped)."""
+    b = res.labels.shape[0]
+    where = jnp.where(idx >= 0, idx, b)  # out of bounds: dropped
+    return jax.tree_util.tree_map(lambda a, s: a.at[where].set(s.astype(a.dtype), mode="drop"), res, sub)
+
+
+def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: CascadeConfig | None = None,
+                     key=None, parity: str = "physical", optical_centre=None, focal=None, flux=None,
+                     check: bool = True, return_stats: bool = False, **overrides):
+    """Identify star maps with improved mode through the two-stage cascade (module docstring).
+
+    Same inputs and outputs as :func:`mvdt_jax.identify` with ``lam=None, mode="improved"``:
+    ``xy [N, 2]`` or ``[B, N, 2]`` (any unit), ``valid [N]`` / ``[B, N]``, ``parity``,
+    ``optical_centre`` ``[2]`` / ``[B, 2]`` (input units), ``focal`` scalar / ``[B]`` (input units per
+    radian), ``flux`` ``[N]`` / ``[B, N]`` (needed by ``stage1_reference="brightest"``), and
+    ``**overrides`` of :class:`MVDTConfig` / :class:`RunOptions` applied to both stages. ``cascade``:
+    the :class:`CascadeConfig` (default: its defaults). ``mode`` must be ``"improved"``: faithful mode
+    reports the best hypothesis of all references, with no relabel that makes a different start
+    converge to the same labels, so a cascade could not promise its labels.
+
+    Returns:
+        an :class:`~mvdt_jax.identify.Identification` (``[B, ...]``, or one map's fields for ``[N, 2]``);
+        with ``return_stats=True`` the pair ``(Identification, CascadeStats)``.
+    """
+    if mode != "improved":
+        raise ValueError(f"identify_cascade supports mode='improved' only, got {mode!r}")
+    cc = (cascade or CascadeConfig()).validate()
+    if "lam" in overrides or "config" in overrides:
+        raise ValueError("identify_cascade runs lam=None improved mode: pass stage-1 options in cascade=")
+    if check:
+        xy, valid, single = check_points(xy, valid)
+    else:
+        single = np.ndim(xy) == 2
+        xy = np.asarray(xy, np.float32)[None] if single else np.asarray(xy, np.float32)
+        valid = (np.ones(xy.shape[:2], bool) if valid is None
+                 else np.asarray(valid, bool).reshape(xy.shape[:2]))
+    b, n = xy.shape[:2]
+    if flux is not None:
+        flux = np.asarray(flux, np.float32).reshape(b, n)
+    common = dict(mode="improved", key=key, parity=parity, optical_centre=optical_centre, focal=focal,
+                  flux=flux, check=False, **overrides)
+    if b == 0 or n == 0:  # nothing to identify: the full path's empty result
+        res = identify(db, xy, valid, lam=None, **common)
+        stats = CascadeStats(np.zeros(b, bool), 0, 0)
+        return _out(res, single, stats, return_stats)
+    full_rounds = overrides.get("refine_rounds", make_config(None, "improved").refine_rounds)
+    stage1 = {**common, "reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
+              "refine_rounds": min(cc.stage1_refine_rounds, full_rounds)}
+    res1 = identify(db, xy, valid, lam=cc.stage1_lam, **stage1)
+    cfg = make_config(None, "improved", **{k: v for k, v in overrides.items()
+                                          if k not in ("chunk", "buckets", "devices")})
+    cert = certify(db, xy, valid, res1, cc, optical_centre=optical_centre, focal=focal, config=cfg)
+    undecided = np.nonzero(~cert)[0]
+    m = undecided.size
+    p = stage2_bucket(m, cc.min_bucket, b)
+    res = res1
+    if m:
+        idx = np.full(p, -1, np.int32)
+        idx[:m] = undecided
+        idx_j = jnp.asarray(idx)
+        parts = [jnp.asarray(xy), jnp.asarray(valid)]
+        centre_b = optical_centre is not None and np.ndim(optical_centre) == 2
+        focal_b = focal is not None and np.ndim(focal) == 1 and np.size(focal) == b and b > 1
+        if centre_b:
+            parts.append(jnp.asarray(optical_centre, jnp.float32))
+        if focal_b:
+            parts.append(jnp.asarray(focal, jnp.float32))
+        if flux is not None:
+            parts.append(jnp.asarray(flux))
+        got = list(_gather(idx_j, *parts))
+        sub_xy, sub_valid = got.pop(0), got.pop(0)
+        sub = dict(common)
+        if centre_b:  # padding maps get a copy of a real map's centre (they have no valid point)
+            sub["optical_centre"] = np.asarray(optical_centre, np.float32)[np.maximum(idx, 0)]
+            got.pop(0)
+        if focal_b:
+            sub["focal"] = np.asarray(focal, np.float32)[np.maximum(idx, 0)]
+            got.pop(0)
+        if flux is not None:
+            sub["flux"] = got.pop(0)
+        res2 = identify(db, sub_xy, sub_valid, lam=None, **sub)
+        res = _scatter(res1, res2, idx_j)
+    return _out(res, single, CascadeStats(cert, int(m), int(p)), return_stats)
+
+
+def _out(res, single, stats, return_stats):
+    if single:
+        res = jax.tree_util.tree_map(lambda a: a[0], res)
+    return (res, stats) if return_stats else res
+
+
+def identify_cascade_stats(db, xy, valid=None, **kwargs) -> tuple[Identification, CascadeStats]:
+    """:func:`identify_cascade` with its :class:`CascadeStats` (which stage decided each map)."""
+    return identify_cascade(db, xy, valid, return_stats=True, **kwargs)
