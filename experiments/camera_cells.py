@@ -22,6 +22,7 @@ import time
 import numpy as np
 
 from experiments import records
+from mvdt_jax.config import split_database_options
 
 log = logging.getLogger("sweep")
 KIND_GUIDE, KIND_NOT_IN_CATALOG, KIND_FALSE, KIND_BLEND = 1, 2, 3, 4
@@ -128,18 +129,21 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
     fov = float(base.fov_deg)
     centre = (base.width_px / 2.0, base.height_px / 2.0)
     focal = (base.width_px / 2.0) / np.tan(np.radians(fov) / 2.0)
-    extra = {"optical_centre": centre}
-    if s.mode == "improved":
-        extra["focal"] = focal
-    options = {k: v for k, v in s.options.items() if k != "skip_ranks"}
+    # what the sweep's MVDT-SI is told: the frame's optical centre and (used by improved mode) focal length
+    map_camera = mj.MapCamera(parity="physical", width_px=base.width_px, height_px=base.height_px,
+                              centre_px=centre, focal_px=focal)
+    options, db_options = split_database_options(s.options)
     bar = tqdm(total=len(cells), initial=len(done), desc=f"camera {base.name} {s.mode_label}", unit="cell",
                disable=not s.progress, file=sys.stderr, dynamic_ncols=True)
     try:
         for depth in sorted({d for d, _ in todo}):
             t0 = time.perf_counter()
             cat = mj.load_catalog("hipparcos", mag_limit=depth)
-            db = load_or_build_database(cat, fov, skip_ranks=int(s.options.get("skip_ranks", 4)))
+            db = load_or_build_database(cat, fov, skip_ranks=int(db_options.get("skip_ranks", 4)))
             db_s = time.perf_counter() - t0
+            solver_id = "svst_si" if s.algorithm_id == "svst" else f"mvdt_{s.mode}"
+            solver = mj.make_solver(solver_id, None, fov, database=db, lam=s.lam, check=True,
+                                    **options)
             warm = {}
             for limit in [v for d, v in todo if d == depth]:
                 maps, key_refs = camera_frames(db, base, limit, s.seed, s.n_maps, sky)
@@ -151,13 +155,11 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
                 # the measured fluxes: used by reference="brightest" only (algorithm.options)
                 flux = np.pad(np.asarray(maps.info["flux"]), ((0, pad), (0, 0)))
 
-                def call(b, xy=xy, valid=valid, flux=flux, key_refs=key_refs, db=db, bs=bs):
+                def call(b, xy=xy, valid=valid, flux=flux, key_refs=key_refs, solver=solver, bs=bs):
                     t = time.perf_counter()
                     sl = slice(b * bs, (b + 1) * bs)
-                    res = mj.identify(db, xy[sl], valid[sl], lam=s.lam, mode=s.mode, flux=flux[sl],
-                                      key=jax.random.fold_in(key_refs, b), **extra, **options)
-                    jax.block_until_ready(res.labels)
-                    return res, time.perf_counter() - t
+                    batch = mj.MapBatch(xy[sl], valid[sl], flux=flux[sl], key=jax.random.fold_in(key_refs, b))
+                    return solver.solve(batch, map_camera), time.perf_counter() - t
 
                 if "first_s" not in warm:
                     _, warm["first_s"] = call(0)

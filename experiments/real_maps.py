@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+import mvdt_jax as mj
 from experiments.real_maps_report import (
     MODES,
     jsonable,
@@ -194,11 +195,14 @@ def tetra3rs_solve(tdb, xy_px, width_px, attempts, hip_to_contest=None, census_c
     ``pixel_to_world`` rays of the centroids and frame corners, and, with ``census_cat``, the stars of
     that catalog its attitude puts inside the frame (``census_in_frame`` ids)."""
     from mvdt_jax.geometry import radec_to_unit
-    from mvdt_jax.peers.tetra3rs_adapter import solve_frame
 
     # a mirrored map goes over as it is (parity "physical": tetra3rs solves mirror images too, with
     # parity_flip set), so that the committed comparison stays the same
-    fr = solve_frame(tdb, xy_px, width_px=width_px, parity="physical", attempts=attempts)
+    solver = mj.make_solver("tetra3rs", None, tdb.fov_deg, database=tdb, attempts=attempts)
+    xy_px = np.asarray(xy_px, np.float64)
+    sol = solver.solve(mj.MapBatch(xy_px[None], np.ones((1, len(xy_px)), bool)),
+                       mj.MapCamera(parity="physical", width_px=int(width_px)))
+    fr = sol.detail.frames[0]
     ids = fr.labels
     contest_ids = ids.copy()
     if hip_to_contest is not None:
@@ -497,7 +501,6 @@ def run_real_maps(cfg: dict) -> list[dict]:
     if cfg["peer"] == "tetra3rs":
         import tetra3rs
 
-        import mvdt_jax as mj
         from mvdt_jax.peers.tetra3rs_adapter import Tetra3rsDatabase
 
         env["tetra3rs_version"] = getattr(tetra3rs, "__version__", "")

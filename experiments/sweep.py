@@ -21,13 +21,14 @@ import math
 import statistics
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from experiments import records
+from mvdt_jax.config import DATABASE_OPTIONS, RUN_FIELDS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +36,6 @@ CONF_DIR = ROOT / "conf"
 EXPERIMENT = "sweep"
 MODES = ("faithful", "improved")
 PROTOCOLS = ("paper", "sensor", "camera")
-DATABASE_OPTIONS = ("skip_ranks",)  # algorithm.options keys that go to build_database
 SENSOR_WIDTH_PX = 1024  # simulate()'s sensor frame side (its default, with 0.5 px centroid noise)
 CELL_SHAPES = ("product", "axes")
 GROUPS = ("catalog", "algorithm", "grid", "camera")
@@ -335,20 +335,19 @@ def matching_bytes(s: SweepSettings, db) -> int:
 
 
 def _identify_fn(s: SweepSettings, db, parity: str):
-    """``fn(xy, valid, key) -> Identification`` for the configured algorithm."""
+    """``fn(xy, valid, key) -> mvdt_jax.solvers.Solution`` for the configured algorithm (its registry
+    entry, sharing ``db``)."""
     import mvdt_jax as mj
 
-    if s.algorithm_id == "svst":
-        config = replace(mj.SVST_SI, **s.options)
-        return lambda xy, valid, key: mj.identify(db, xy, valid, config=config, key=key, parity=parity,
-                                                  check=False)
-    # sensor frames: the optical axis is the frame centre, known to any real camera (the paper's
-    # maps carry no such point: the centre is fitted, or not needed, there)
-    centre_px = (SENSOR_WIDTH_PX / 2.0, SENSOR_WIDTH_PX / 2.0)
-    extra = {"optical_centre": centre_px} if s.protocol == "sensor" else {}
+    solver_id = "svst_si" if s.algorithm_id == "svst" else f"mvdt_{s.mode}"
     options = {k: v for k, v in s.options.items() if k not in DATABASE_OPTIONS}
-    return lambda xy, valid, key: mj.identify(db, xy, valid, lam=s.lam, mode=s.mode, key=key, parity=parity,
-                                              check=False, **extra, **options)
+    solver = mj.solvers.make_solver(solver_id, None, s.fov_deg, database=db, lam=s.lam, **options)
+    # sensor frames: the optical axis is the frame centre, known to any real camera (the paper's
+    # maps carry no such point: the centre is fitted, or not needed, there); SVST-SI as the paper's
+    centre_px = (SENSOR_WIDTH_PX / 2.0, SENSOR_WIDTH_PX / 2.0)
+    known = s.protocol == "sensor" and s.algorithm_id != "svst"
+    camera = mj.solvers.MapCamera(parity=parity, centre_px=centre_px if known else None)
+    return lambda xy, valid, key: solver.solve(mj.solvers.MapBatch(xy, valid, key=key), camera)
 
 
 def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch=None) -> dict:
@@ -384,7 +383,6 @@ def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch
             raise SweepError(f"identify refused mode={s.mode!r}: {exc}") from exc
         except TypeError as exc:  # an unknown key in algorithm.options
             raise SweepError(f"invalid algorithm.options={s.options!r}: {exc}") from exc
-        jax.block_until_ready(res.labels)
         return res, time.perf_counter() - t0
 
     if "first_s" not in warm:  # the run's first call compiles identify for (batch, n_max, config)
@@ -393,7 +391,7 @@ def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch
     for b in range(n_batches):
         res, dt = call(b)
         labels.append(np.asarray(res.labels))
-        certified.append(np.asarray(res.window_certified))
+        certified.append(np.asarray(res.detail.window_certified))
         times.append(dt)
         if on_batch:
             on_batch(b + 1, n_batches)
@@ -463,7 +461,7 @@ def _run_cells(s: SweepSettings, todo, names, label) -> dict:
 
     # MVDTConfig and RunOptions fields, plus DATABASE_OPTIONS (passed to build_database instead)
     allowed = sorted(({f.name for f in dataclasses.fields(mj.MVDTConfig)} - {"lam"}) | set(DATABASE_OPTIONS)
-                     | set(mj.config.RUN_FIELDS))
+                     | set(RUN_FIELDS))
     unknown = sorted(set(s.options) - set(allowed))
     if unknown:
         raise ConfigError(f"invalid algorithm.options key(s) {', '.join(unknown)}: allowed keys are "

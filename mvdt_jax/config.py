@@ -142,6 +142,24 @@ to compile (a third gives the same labels a little faster but a markedly longer 
 docs/ALGORITHM.md §11)."""
 
 
+DATABASE_OPTIONS = ("skip_ranks",)
+"""Options of the guide database (:func:`mvdt_jax.build_database`), not of the algorithm: an options
+dict that mixes them (a sweep's ``algorithm.options``) is split by :func:`split_database_options`."""
+
+FRAME_PROFILE = dict(skip_window=2048, n_cand=10)
+"""Improved mode's switches for real camera frames (the frame pipeline, :mod:`mvdt_jax.solve`): a wider
+candidate search, for frames whose detections miss many catalog stars (docs/ALGORITHM.md §7)."""
+FRAME_DATABASE = dict(skip_ranks=7)
+"""The guide database those frames need: views that miss up to four of a reference's 7 nearest catalog
+neighbours."""
+
+
+def split_database_options(options: dict) -> tuple[dict, dict]:
+    """``options`` split into algorithm options and :data:`DATABASE_OPTIONS`."""
+    db = {k: v for k, v in options.items() if k in DATABASE_OPTIONS}
+    return {k: v for k, v in options.items() if k not in DATABASE_OPTIONS}, db
+
+
 def split_options(options: dict) -> tuple[dict, dict]:
     """``options`` split into :class:`MVDTConfig` fields and :class:`RunOptions` fields."""
     run = {k: v for k, v in options.items() if k in RUN_FIELDS}

@@ -28,16 +28,15 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .config import FRAME_DATABASE, FRAME_PROFILE
 from .geometry import unit_to_radec
-from .identify import MIRROR_FLIP, PARITIES
+from .parity import MIRROR_FLIP, PARITIES
 
 MIN_ATTITUDE_MATCHES = 3  # identified stars needed to fit (and so to check) an attitude
 WARN_RMS_PX = 3.0  # residual RMS (in pixels) above which the labels are flagged as doubtful
 WARN_FOV_DEVIATION = 0.05  # |fitted FOV / given FOV - 1| above which the labels are flagged as doubtful
-# Improved mode for real frames: views that miss up to four of a reference's seven nearest catalog
-# neighbours (real frames lose stars inside the field too), searched more widely. Slower per map than
-# the simulation default, which does not matter for a few frames.
-SPARSE = {"skip_ranks": 7, "skip_window": 2048, "n_cand": 10}
+# improved mode for real frames runs config.FRAME_PROFILE on a config.FRAME_DATABASE database: real frames
+# lose stars inside the field too; slower per map than the simulation default, which a few frames allow
 MAX_RMS_PX = 3.0  # improved mode's residual limit for a frame (in pixels at the centre)
 # automatic catalog depth (auto_mag_limit): the grid searched and its bounds (V magnitudes)
 DEPTH_STEP_MAG = 0.25
@@ -310,7 +309,7 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
         depth, depth_rule = choose_mag_limit(int(np.median(counts)), camera, catalog)
     elif depth is None:
         depth_rule = "fixed"
-    ranks = SPARSE["skip_ranks"] if mode == "improved" else 4
+    ranks = FRAME_DATABASE["skip_ranks"] if mode == "improved" else 4
     cat, db = catalog_database(catalog, float(camera.fov_deg), depth, ranks, database_cache)
     cap = _pad(int(counts.max())) if capacity is None else int(capacity)
     if counts.max() > cap:
@@ -329,9 +328,8 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
         # residual limit is set in pixels (centroids of real frames are often worse than 0.5 px)
         ov.setdefault("max_rms_arcsec", frame_max_rms_arcsec(camera))
         ov.setdefault("focal", focal_px)
-        for name, value in SPARSE.items():
-            if name != "skip_ranks":
-                ov.setdefault(name, value)
+        for name, value in FRAME_PROFILE.items():
+            ov.setdefault(name, value)
     res = mj.identify(db, xy, valid, lam=lam, mode=mode, key=seed, parity=camera.parity,
                       optical_centre=None if camera.fit_centre else centre.astype(np.float32), **ov)
     res = jax.tree_util.tree_map(np.asarray, res)
@@ -539,7 +537,7 @@ class Solver:
         if depth is None and catalog == "hipparcos":
             depth, _ = choose_mag_limit(expected_points or capacity // 2, self.camera, catalog)
         self.mag_limit = depth
-        ranks = SPARSE["skip_ranks"] if mode == "improved" else 4
+        ranks = FRAME_DATABASE["skip_ranks"] if mode == "improved" else 4
         self.cat, self.db = catalog_database(catalog, float(self.camera.fov_deg), depth, ranks)
 
     def _trim(self, frame: Frame) -> Frame:

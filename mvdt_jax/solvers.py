@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import reasons
-from .config import SVST_SI, MVDTConfig, RunOptions
+from .config import SVST_SI, MVDTConfig, RunOptions, split_database_options
 from .identify import identify
 from .parity import PARITIES
 
@@ -132,7 +132,8 @@ class MVDTSolver:
     """MVDT-SI (or SVST-SI) over :func:`mvdt_jax.identify` with one guide database.
 
     ``mode`` "faithful" / "improved" with ``lam`` (``None``: λ=N) and ``options`` (MVDTConfig fields),
-    or a full ``config``; ``run``: :class:`mvdt_jax.config.RunOptions`."""
+    or a full ``config``; ``run``: :class:`mvdt_jax.config.RunOptions`; ``check``: validate the points on
+    the host first (:func:`mvdt_jax.identify`'s ``check``; off for device arrays already checked)."""
 
     name: str
     database: Any
@@ -141,6 +142,7 @@ class MVDTSolver:
     config: MVDTConfig | None = None
     options: dict = field(default_factory=dict)
     run: RunOptions | None = None
+    check: bool = False
 
     @property
     def database_bytes(self) -> int:
@@ -157,7 +159,7 @@ class MVDTSolver:
             extra["flux"] = maps.flux
         key = maps.key if maps.key is not None else 0
         kw = {"config": self.config} if self.config is not None else {"lam": self.lam, "mode": self.mode}
-        res = identify(self.database, maps.xy, maps.valid, key=key, parity=camera.parity, check=False,
+        res = identify(self.database, maps.xy, maps.valid, key=key, parity=camera.parity, check=self.check,
                        run=self.run, **kw, **extra, **self.options)
         res = jax.block_until_ready(res)
         return Solution(np.asarray(res.labels), np.asarray(res.n_matched), np.asarray(res.identified),
@@ -165,14 +167,16 @@ class MVDTSolver:
 
 
 def _mvdt(mode, lam=None, config=None, name="MVDT-SI"):
-    def build(catalog, fov_deg, *, database=None, run=None, **options):
+    def build(catalog, fov_deg, *, database=None, run=None, check=False, **options):
+        options, db_options = split_database_options(options)
+        if database is not None and db_options:
+            raise ValueError(f"database options {sorted(db_options)} given with a built database")
         if database is None:
             from .database import build_database
 
-            db_options = {k: options.pop(k) for k in ("skip_ranks",) if k in options}
             database = build_database(catalog, fov_deg=fov_deg, **db_options)
         return MVDTSolver(name, database, mode=mode, lam=options.pop("lam", lam), config=config,
-                          options=options, run=run)
+                          options=options, run=run, check=check)
     return build
 
 

@@ -18,7 +18,9 @@ class PeerResult(NamedTuple):
     """labels ``[B, N] int32`` (catalog ids, -1 none), n_matched ``[B]``, identified ``[B] bool``,
     solve_ms ``[B] float64`` (the solver's own solve time), wall_s ``[B]`` (our wall clock per map,
     conversion included), status ``[B]`` strings; attitude ``[B, 4]`` (RA, Dec, roll, FOV in degrees in
-    the solver's own conventions, NaN when not solved) where the adapter reports it, else ``None``."""
+    the solver's own conventions, NaN when not solved) where the adapter reports it, else ``None``;
+    frames: the adapter's per-frame results (tetra3rs: ``Tetra3rsFrame``, with its attitude's
+    pixel <-> sky mapping) where it keeps them, else ``None``."""
 
     labels: np.ndarray
     n_matched: np.ndarray
@@ -27,6 +29,7 @@ class PeerResult(NamedTuple):
     wall_s: np.ndarray
     status: np.ndarray
     attitude: np.ndarray | None = None
+    frames: list | None = None
 
 
 def check_parity(parity: str) -> None:

@@ -225,7 +225,7 @@ def solve(
     :func:`mvdt_jax.peers.common.brightness_order`), or ``flux [B, N]`` (measured fluxes, as camera
     frames carry) to take the order and brightness from. ``height_px`` defaults to ``width_px``; the
     image centre is ``(W/2, H/2)``. ``attempts``: see :func:`solve_frame`. The result's ``attitude``
-    is tetra3rs's (:meth:`Tetra3rsFrame.attitude`)."""
+    is tetra3rs's (:meth:`Tetra3rsFrame.attitude`), its ``frames`` the :class:`Tetra3rsFrame` of each."""
     xy = np.asarray(xy, np.float64)
     valid = np.asarray(valid, bool)
     b, n = valid.shape
@@ -236,6 +236,7 @@ def solve(
     wall = np.zeros(b)
     status = np.empty(b, dtype=object)
     attitude = np.full((b, 4), np.nan)
+    frames = []
     for i in range(b):
         idx = orders[i]
         fr = solve_frame(
@@ -251,5 +252,6 @@ def solve(
         )
         labels[i, idx] = fr.labels
         status[i], solve_ms[i], wall[i], attitude[i] = fr.status, fr.solve_ms, fr.wall_s, fr.attitude()
+        frames.append(fr)
     nm = (labels >= 0).sum(axis=1).astype(np.int32)
-    return PeerResult(labels, nm, nm > 0, solve_ms, wall, status, attitude)
+    return PeerResult(labels, nm, nm > 0, solve_ms, wall, status, attitude, frames)
