@@ -59,11 +59,13 @@ class CascadeConfig:
     stage1_refine_rounds: stage 1's fit + relabel rounds. Full improved mode runs ``refine_rounds`` (2):
     when stage 1 runs one round and its labels pass the fixed-point test, a second round would relabel
     with the same camera to the same labels, so one round gives the two-round result at less cost;
+    stage1_chunk, stage1_buckets: stage 1's :class:`RunOptions` chunk width and size buckets (``None``:
+    the improved-mode defaults, or what ``**overrides`` gave);
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it).
     """
 
-    stage1_lam: int = 6
-    stage1_verify_top: int = 16
+    stage1_lam: int = 4
+    stage1_verify_top: int = 8
     stage1_reference: str = "centre"
     min_matches: int = 6
     min_fraction: float = 0.0
@@ -72,6 +74,8 @@ class CascadeConfig:
     fixed_point: bool = True
     refit: bool = False
     stage1_refine_rounds: int = 1
+    stage1_chunk: int | None = None
+    stage1_buckets: int | None = 1
     min_bucket: int = 64
 
     def validate(self) -> CascadeConfig:
@@ -124,7 +128,7 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
         n_lab = jnp.sum(lab >= 0)
         n_valid = jnp.sum(valid)
         ok = (r.identified & r.attitude_ok & (n_lab >= cc.min_matches)
-              & (n_lab >= cc.min_fraction * n_valid)
+              & (n_lab.astype(jnp.float32) >= cc.min_fraction * n_valid.astype(jnp.float32))
               & (r.rms_arcsec <= cc.max_rms_arcsec)
               & ((focal0 <= 0) | (jnp.abs(r.focal - focal0) <= cc.max_focal_error * focal0)))
         if cc.fixed_point:
@@ -249,11 +253,17 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
                   flux=flux, check=False, **overrides)
     if b == 0 or n == 0:  # nothing to identify: the full path's empty result
         res = identify(db, xy, valid, lam=None, **common)
+        if b == 0:  # identify's empty result keeps its one-point dummy width: give it the input's
+            res = res._replace(labels=jnp.full((0, n), -1, jnp.int32),
+                               residual_arcsec=jnp.full((0, n), jnp.nan, jnp.float32))
         stats = CascadeStats(np.zeros(b, bool), 0, 0)
         return _out(res, single, stats, return_stats)
     full_rounds = overrides.get("refine_rounds", make_config(None, "improved").refine_rounds)
     stage1 = {**common, "reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
               "refine_rounds": min(cc.stage1_refine_rounds, full_rounds)}
+    for name in ("chunk", "buckets"):
+        if getattr(cc, "stage1_" + name) is not None:
+            stage1[name] = getattr(cc, "stage1_" + name)
     res1 = identify(db, xy, valid, lam=cc.stage1_lam, **stage1)
     cfg = make_config(None, "improved", **{k: v for k, v in overrides.items()
                                           if k not in ("chunk", "buckets", "devices")})

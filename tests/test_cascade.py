@@ -1,0 +1,139 @@
+"""The improved-mode cascade (mvdt_jax/cascade.py): its labels are the full lam=N path's, undecided maps
+run the full path, edge cases, and no recompilation on a same-shape second call.
+
+Compile time dominates: every cascade call here uses one batch shape (16 maps) and ``min_bucket=16``,
+so stage 2 always runs at the batch shape of the un-cascaded reference call and reuses its kernel. The
+shared fixture compiles three kernels (full lam=N, stage 1, certification): 15-30 s on 2 busy cores, so
+the tests that use it are marked slow."""
+
+import jax
+import numpy as np
+import pytest
+
+import mvdt_jax as mj
+from mvdt_jax import reasons
+from mvdt_jax.cascade import CascadeConfig, _certify, certify, identify_cascade, stage2_bucket
+from mvdt_jax.identify import trace_count
+
+B, N = 16, 40
+CENTRE = (512.0, 512.0)
+CC = CascadeConfig(min_bucket=B)
+
+
+def _maps(db, seed):
+    """``B`` sensor frames, the last three cut to 0, 1 and 3 valid points (and one left all padding)."""
+    m = mj.simulate(db, seed, n_maps=3 * B, protocol="sensor", width_px=1024)
+    xy, valid, truth = np.array(m.xy), np.array(m.valid), np.array(m.truth)
+    order = np.argsort(~valid, axis=1, kind="stable")  # valid points first, then cut to N points
+    xy, valid, truth = (np.take_along_axis(a, order.reshape(order.shape + (1,) * (a.ndim - 2)), axis=1)
+                        for a in (xy, valid, truth))
+    small = np.nonzero(valid.sum(1) <= N)[0][:B]
+    assert small.size == B
+    xy, valid, truth = xy[small, :N], valid[small, :N], truth[small, :N]
+    for row, keep in ((B - 3, 0), (B - 2, 1), (B - 1, 3)):
+        idx = np.nonzero(valid[row])[0]
+        valid[row, idx[keep:]] = False
+        xy[row, idx[keep:]] = 0.0
+    return xy, valid, truth, m.parity
+
+
+@pytest.fixture(scope="module")
+def runs(db12):
+    xy, valid, truth, parity = _maps(db12, 31)
+    kw = dict(parity=parity, optical_centre=CENTRE)
+    full = jax.device_get(mj.identify(db12, xy, valid, lam=None, mode="improved", **kw))
+    res, stats = identify_cascade(db12, xy, valid, cascade=CC, return_stats=True, **kw)
+    return dict(xy=xy, valid=valid, truth=truth, kw=kw, full=full, res=jax.device_get(res), stats=stats)
+
+
+@pytest.mark.slow
+def test_certified_maps_equal_full_path(runs):
+    full, res, st = runs["full"], runs["res"], runs["stats"]
+    assert st.certified.sum() >= B // 2  # most clean frames are decided by stage 1
+    np.testing.assert_array_equal(res.labels[st.certified], full.labels[st.certified])
+    for f in ("n_matched", "identified", "reason", "attitude_ok"):
+        np.testing.assert_array_equal(getattr(res, f)[st.certified], getattr(full, f)[st.certified])
+
+
+@pytest.mark.slow
+def test_undecided_maps_run_the_full_path(runs):
+    full, res, st = runs["full"], runs["res"], runs["stats"]
+    und = ~st.certified
+    assert st.n_stage2 == und.sum() and st.stage2_batch == B
+    # the edge maps (0, 1, 3 valid points) cannot be certified: the full path says "no hypothesis"
+    assert und[-3:].all()
+    assert np.all(res.labels[-3:] == -1) and np.all(res.reason[-3:] == reasons.NO_HYPOTHESIS)
+    for f in ("labels", "n_matched", "identified", "reason", "ref_index", "ref_star", "score"):
+        np.testing.assert_array_equal(getattr(res, f)[und], getattr(full, f)[und])
+    np.testing.assert_array_equal(res.labels, full.labels)  # so: every map as the full path labels it
+
+
+@pytest.mark.slow
+def test_nothing_certified_is_the_full_path(db12, runs):
+    none = CascadeConfig(min_bucket=B, min_matches=999)
+    res, st = identify_cascade(db12, runs["xy"], runs["valid"], cascade=none, return_stats=True, **runs["kw"])
+    assert not st.certified.any() and st.n_stage2 == B
+    full = runs["full"]
+    for f in full._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(res, f)), np.asarray(getattr(full, f)), err_msg=f)
+
+
+@pytest.mark.slow
+def test_same_shape_second_call_does_not_recompile(db12, runs):
+    xy, valid, _, parity = _maps(db12, 32)
+    before, cert_before = trace_count(), _certify._cache_size()
+    res, st = identify_cascade(db12, xy, valid, cascade=CC, return_stats=True, **runs["kw"])
+    jax.block_until_ready(res)
+    assert trace_count() == before and _certify._cache_size() == cert_before
+    assert st.stage2_batch == B
+
+
+@pytest.mark.slow
+def test_all_padding_batch(db12, runs):
+    xy = np.zeros((B, N, 2), np.float32)
+    res, st = identify_cascade(db12, xy, np.zeros((B, N), bool), cascade=CC, return_stats=True, **runs["kw"])
+    assert not st.certified.any()
+    assert np.all(np.asarray(res.labels) == -1) and not np.asarray(res.identified).any()
+
+
+@pytest.mark.slow
+def test_certify_rejects_wrong_plate_scale(db12, runs):
+    """A certified map whose given focal length is off by 10 % is no longer certified."""
+    st = runs["stats"]
+    res1 = mj.identify(db12, runs["xy"], runs["valid"], lam=4, mode="improved", verify_top=8, refine_rounds=1,
+                       buckets=1, **runs["kw"])
+    ok = certify(db12, runs["xy"], runs["valid"], res1, CC, optical_centre=CENTRE)
+    np.testing.assert_array_equal(ok, st.certified)
+    f = np.asarray(res1.focal)
+    off = certify(db12, runs["xy"], runs["valid"], res1, CC, optical_centre=CENTRE,
+                  focal=np.where(np.isfinite(f), 1.1 * f, 1.0))
+    assert not off.any()
+
+
+def test_stage2_bucket():
+    assert stage2_bucket(0, 64, 1000) == 0
+    assert stage2_bucket(1, 64, 1000) == 64
+    assert stage2_bucket(65, 64, 1000) == 128
+    assert stage2_bucket(600, 64, 1000) == 1024
+    assert stage2_bucket(900, 64, 900) == 960  # capped at the batch rounded up to min_bucket
+    assert stage2_bucket(5, 64, 10) == 64
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        CascadeConfig(stage1_lam=0).validate()
+    with pytest.raises(ValueError):
+        CascadeConfig(stage1_reference="random").validate()
+    with pytest.raises(ValueError):
+        CascadeConfig(min_fraction=1.5).validate()
+
+
+@pytest.mark.slow
+def test_zero_maps_and_single_map(db12, runs):
+    with pytest.raises(ValueError):
+        identify_cascade(db12, runs["xy"], runs["valid"], mode="faithful")
+    empty = identify_cascade(db12, np.zeros((0, N, 2), np.float32), np.zeros((0, N), bool), **runs["kw"])
+    assert empty.labels.shape == (0, N)
+    one = identify_cascade(db12, runs["xy"][0], runs["valid"][0], **runs["kw"])
+    assert one.labels.shape == (N,)
+    np.testing.assert_array_equal(np.asarray(one.labels), runs["full"].labels[0])
