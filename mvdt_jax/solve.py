@@ -31,6 +31,7 @@ import numpy as np
 from .config import FRAME_DATABASE, FRAME_PROFILE
 from .geometry import unit_to_radec
 from .parity import MIRROR_FLIP, PARITIES
+from .solvers import MapBatch, MapCamera, MVDTSolver
 
 MIN_ATTITUDE_MATCHES = 3  # identified stars needed to fit (and so to check) an attitude
 WARN_RMS_PX = 3.0  # residual RMS (in pixels) above which the labels are flagged as doubtful
@@ -291,8 +292,6 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
     """
     import jax
 
-    import mvdt_jax as mj
-
     from .attitude import fit_attitude, pixels_to_rays
 
     if mode not in ("improved", "faithful"):
@@ -330,8 +329,12 @@ def solve_frames(frames: Sequence[Frame], camera: Camera, *, catalog: str = "hip
         ov.setdefault("focal", focal_px)
         for name, value in FRAME_PROFILE.items():
             ov.setdefault(name, value)
-    res = mj.identify(db, xy, valid, lam=lam, mode=mode, key=seed, parity=camera.parity,
-                      optical_centre=None if camera.fit_centre else centre.astype(np.float32), **ov)
+    # the MVDT-SI entry of the solver registry, told the camera's centre (unless fitted) and focal length
+    focal = ov.pop("focal", None)
+    solver = MVDTSolver("MVDT-SI", db, mode=mode, lam=lam, options=ov, check=True)
+    map_camera = MapCamera(parity=camera.parity, centre_px=None if camera.fit_centre else tuple(centre),
+                           focal_px=focal)
+    res = solver.solve(MapBatch(xy, valid, key=seed), map_camera).detail
     res = jax.tree_util.tree_map(np.asarray, res)
     labels = np.where(valid, res.labels, -1).astype(np.int64)
     mirrored = np.asarray(res.mirrored, bool).reshape(b)

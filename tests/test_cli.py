@@ -300,7 +300,7 @@ def test_cli_default_mode_is_improved(monkeypatch, tmp_path, capsys):
         seen.append(kw.get("mode"))
         return real(*args, **kw)
 
-    monkeypatch.setattr(mj, "identify", spy)
+    monkeypatch.setattr(mj.solvers, "identify", spy)  # the frame pipeline's MVDT-SI entry calls it
     rc, out, err = run_cli(capsys, "identify", XINGTU01, "--fov", 12, "--width-px", 512, "--json")
     assert rc == 0, err
     assert err.strip() == ""  # no notice: improved mode exists, nothing falls back

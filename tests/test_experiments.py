@@ -183,7 +183,9 @@ def _fake_identify(calls):
     def fake(db, xy, valid=None, lam=None, mode="faithful", key=None, **kw):
         calls.append(dict(lam=lam, mode=mode, **kw))
         b, n = xy.shape[:2]
-        return SimpleNamespace(labels=np.full((b, n), -1, np.int32), window_certified=np.ones(b, np.float32))
+        return SimpleNamespace(labels=np.full((b, n), -1, np.int32), window_certified=np.ones(b, np.float32),
+                               n_matched=np.zeros(b, np.int32), identified=np.zeros(b, bool),
+                               reason=np.ones(b, np.int32))
     return fake
 
 
@@ -203,11 +205,12 @@ def _fake_simulate(db, key, n_maps, protocol="paper", sigma=0, phi=0, n_max=None
 
 @pytest.fixture
 def fake_library(monkeypatch):
-    """mj.identify and mj.simulate replaced by fakes; the identify calls are returned."""
+    """mj.identify (as the solver registry calls it) and mj.simulate replaced by fakes; the identify calls
+    are returned."""
     import mvdt_jax as mj
 
     calls = []
-    monkeypatch.setattr(mj, "identify", _fake_identify(calls))
+    monkeypatch.setattr(mj.solvers, "identify", _fake_identify(calls))
     monkeypatch.setattr(mj, "simulate", _fake_simulate)
     return calls
 
@@ -239,7 +242,7 @@ def test_identify_refusal_is_one_line(tmp_path, fake_library, monkeypatch):
 
     def refuse(*a, **k):
         raise ValueError("mode='improved' is not available yet in this version")
-    monkeypatch.setattr(mj, "identify", refuse)
+    monkeypatch.setattr(mj.solvers, "identify", refuse)
     with pytest.raises(sweep.SweepError, match="not available yet"):
         sweep.run_sweep(compose_cfg(["mode=improved", *CLEAN_TINY, f"results_dir={tmp_path}"]))
     assert not list(tmp_path.rglob("*.json"))
