@@ -33,6 +33,7 @@ import numpy as np
 import mvdt_jax as mj
 from experiments.records import environment
 from mvdt_jax.attitude import project_catalog
+from mvdt_jax.database_cache import load_or_build_database
 from mvdt_jax.image import extract_centroids, read_image
 from mvdt_jax.solve import Camera, Frame, solve_frames
 
@@ -133,7 +134,6 @@ def simulate_preset(name: str, n_frames: int = 500, seed: int = 0) -> dict:
     guide catalog to V <= 8 gives each detection's star and magnitude; blends count their brightest
     star; false detections and stars beyond V = 8 are in no catalog)."""
     from mvdt_jax.camera_sim import load_camera_preset
-    from mvdt_jax.database_cache import load_or_build_database
 
     # every detection (no brightest-K cut), as the census of the real frames counts them
     cam = dataclasses.replace(load_camera_preset(name), max_detections=CENSUS_DETECTIONS)
@@ -162,7 +162,6 @@ def solve_rate_simulated(name: str, n_frames: int = 200, seed: int = 1) -> dict:
     the real ones (:func:`mvdt_jax.solve.solve_frames`, automatic depth), the optical centre at the
     simulator's (W/2, H/2): the fraction identified and the wrong labels, beside the real frames'."""
     from mvdt_jax.camera_sim import load_camera_preset
-    from mvdt_jax.database_cache import load_or_build_database
     from mvdt_jax.metrics import wilson_interval
 
     cam = load_camera_preset(name)

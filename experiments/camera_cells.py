@@ -19,10 +19,15 @@ import statistics
 import sys
 import time
 
+import jax
 import numpy as np
+from tqdm import tqdm
 
+import mvdt_jax as mj
 from experiments import records
+from mvdt_jax import compile_cache
 from mvdt_jax.config import split_database_options
+from mvdt_jax.database_cache import load_or_build_database
 
 log = logging.getLogger("sweep")
 KIND_GUIDE, KIND_NOT_IN_CATALOG, KIND_FALSE, KIND_BLEND = 1, 2, 3, 4
@@ -64,9 +69,6 @@ def camera_frames(db, base, limit: float, seed: int, n_maps: int, sky):
     of camera ``base`` with its 50 % detection magnitude at ``limit``, labelled with ``db``'s guide ids.
     The frames depend on the limit only, so every depth (and every app) sees the same frames; frame ``b``
     is the same for any ``n_maps > b``."""
-    import jax
-
-    import mvdt_jax as mj
 
     cam = dataclasses.replace(base, detect_mag50=limit)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), round(100 * limit))
@@ -97,10 +99,6 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
     """Every (depth, limit) cell of the run (finished ones skipped unless ``force``); returns the records.
     ``metric_keys``: the :func:`mvdt_jax.evaluate` keys a record keeps; ``source``: where the library
     lives and its hash (the sweep's ``library_source``)."""
-    import jax
-
-    import mvdt_jax as mj
-    from mvdt_jax.database_cache import load_or_build_database
 
     if s.catalog != "hipparcos":
         raise ValueError(f"protocol=camera needs catalog=hipparcos (a guide catalog of each depth), got "
@@ -119,9 +117,6 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
              len(cells), len(done), len(todo))
     if not todo:
         return [done[c] for c in cells]
-    from tqdm import tqdm
-
-    from mvdt_jax import compile_cache
 
     compile_cache.enable(s.compilation_cache)
     sky = mj.load_catalog("hipparcos", mag_limit=float(s.extra["sky_mag"]))

@@ -26,6 +26,7 @@ Outputs (:func:`write_outputs`; also run by ``experiments/report.py``):
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import statistics
 import sys
@@ -38,9 +39,12 @@ import jax
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
+import mvdt_jax as mj
 from experiments import compare_tables, records
 from experiments.compare_tables import write_outputs  # noqa: F401  (the app's outputs)
-from mvdt_jax import solvers
+from experiments.records import library_source
+from mvdt_jax import compile_cache, solvers
+from mvdt_jax.database_cache import load_or_build_database
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -313,8 +317,6 @@ _finished = compare_tables.finished
 def run_compare(cfg: DictConfig) -> list[dict]:
     s = validate(cfg)
 
-    from mvdt_jax import compile_cache
-
     # a persistent compilation cache: a re-run (or a resumed run) skips most compilations
     try:
         compile_cache.enable(compile_cache.resolve(cfg.get("compilation_cache", "auto")))
@@ -373,12 +375,8 @@ def _run_camera_block(s: Settings) -> list[dict]:
     """Every (algorithm, depth, limit) cell of the camera protocol: the sweep's camera frames
     (:func:`experiments.camera_cells.camera_frames`, the same frames for every depth and algorithm), the
     guide catalog Hipparcos to V <= depth for every algorithm's database. One record per cell."""
-    import dataclasses
 
-    import mvdt_jax as mj
     from experiments import camera_cells
-    from experiments.sweep import library_source
-    from mvdt_jax.database_cache import load_or_build_database
 
     base = camera_cells.camera_model(s.camera)
     camera = dataclasses.asdict(base)
@@ -451,9 +449,6 @@ def _run_camera_block(s: Settings) -> list[dict]:
 
 
 def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
-    import mvdt_jax as mj
-    from experiments.sweep import library_source
-
     jobs = _jobs(s, protocol)
     names = {}
     done = {}

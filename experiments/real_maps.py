@@ -39,6 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
+import mvdt_jax
 import mvdt_jax as mj
 from experiments.real_maps_report import (
     MODES,
@@ -48,6 +49,10 @@ from experiments.real_maps_report import (
     write_map_csv,
     write_summary,
 )
+from experiments.records import library_source
+from mvdt_jax import compile_cache
+from mvdt_jax.catalog import contest_data_dir
+from mvdt_jax.geometry import radec_to_unit
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -168,7 +173,6 @@ def _best_reference_rank(cat, labels, xy_px):
 
 def load_hip_map(path=None) -> dict[int, int]:
     """HIP -> contest id, for the contest stars with a Hipparcos-2 counterpart within 1 arcsec."""
-    from mvdt_jax.catalog import contest_data_dir
 
     path = Path(path) if path else contest_data_dir() / "contest_id_to_hip.csv"
     out = {}
@@ -194,7 +198,6 @@ def tetra3rs_solve(tdb, xy_px, width_px, attempts, hip_to_contest=None, census_c
     and ``contest_ids`` (mapped; -2 for a HIP star with no contest counterpart), the attitude, the
     ``pixel_to_world`` rays of the centroids and frame corners, and, with ``census_cat``, the stars of
     that catalog its attitude puts inside the frame (``census_in_frame`` ids)."""
-    from mvdt_jax.geometry import radec_to_unit
 
     # a mirrored map goes over as it is (parity "physical": tetra3rs solves mirror images too, with
     # parity_flip set), so that the committed comparison stays the same
@@ -250,7 +253,6 @@ def tetra3rs_solve(tdb, xy_px, width_px, attempts, hip_to_contest=None, census_c
 def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
     """Identify one map in every mode, check it, and return its record (NumPy arrays under ``_arrays``)."""
     from mvdt_jax.contest import PARITY
-    from mvdt_jax.geometry import radec_to_unit
     from mvdt_jax.io import read_centroids
     from mvdt_jax.solve import solve_centroids
 
@@ -467,7 +469,6 @@ def check_config(cfg: dict) -> dict:
         lam = None
     elif not (isinstance(lam, int) and lam >= 1):
         raise RealMapsError(f"invalid lambda={lam!r}: allowed values are N or an integer >= 1")
-    from mvdt_jax import compile_cache
 
     try:
         cache = compile_cache.resolve(cfg.get("compilation_cache", "auto"))
@@ -480,7 +481,6 @@ def check_config(cfg: dict) -> dict:
 def run_real_maps(cfg: dict) -> list[dict]:
     """Pure entry point (``cfg`` a plain dict as in ``conf/real_maps.yaml``); returns the map records."""
     from experiments.records import environment
-    from mvdt_jax.catalog import contest_data_dir
 
     cfg = check_config(cfg)
     out_dir = Path(cfg["out_dir"])
@@ -489,10 +489,6 @@ def run_real_maps(cfg: dict) -> list[dict]:
     out_dir.mkdir(parents=True, exist_ok=True)
     maps_dir = Path(cfg["maps_dir"]) if cfg.get("maps_dir") else contest_data_dir() / "star_maps"
     modes = cfg["modes"]
-
-    import mvdt_jax
-    from experiments.sweep import library_source
-    from mvdt_jax import compile_cache
 
     compile_cache.enable(cfg["compilation_cache"])  # a re-run loads the compiled kernels
 

@@ -117,3 +117,14 @@ def _jsonable(x):
     except ImportError:  # pragma: no cover
         pass
     return str(x)
+
+
+def library_source(module) -> dict:
+    """Where the imported ``mvdt_jax`` lives and a SHA-1 of its ``*.py`` files: pins the code that ran
+    even when the working tree differs from ``git_commit``."""
+    pkg = Path(module.__file__).resolve().parent
+    h = hashlib.sha1()
+    for f in sorted(pkg.rglob("*.py")):
+        h.update(f.relative_to(pkg).as_posix().encode())
+        h.update(f.read_bytes())
+    return {"library_path": str(pkg), "library_sha1": h.hexdigest()[:12]}

@@ -17,13 +17,13 @@ import jax
 import numpy as np
 
 import mvdt_jax as mj
+from experiments.records import library_source
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def main(n_maps: int = 256) -> None:
     from experiments.records import environment
-    from experiments.sweep import library_source
 
     fov_deg, width = 12.0, 512
     db = mj.build_database(mj.load_catalog("contest2019"), fov_deg=fov_deg)

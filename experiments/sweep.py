@@ -25,9 +25,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import hydra
+import jax
+import jax.numpy as jnp
+import numpy as np
 from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
+from tqdm.contrib.logging import logging_redirect_tqdm
 
+import mvdt_jax
+import mvdt_jax as mj
 from experiments import records
+from experiments.records import library_source  # noqa: F401  (its old home)
+from mvdt_jax import compile_cache
 from mvdt_jax.config import DATABASE_OPTIONS, RUN_FIELDS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -131,8 +140,6 @@ def check_value(key: str, value):
             raise _bad(key, value, "true | false")
         return value
     if key == "compilation_cache":
-        from mvdt_jax import compile_cache
-
         try:
             return compile_cache.resolve(value)
         except ValueError as exc:
@@ -311,19 +318,6 @@ def _finished(rec) -> bool:
             and rec.get("star_accuracy") is not None)
 
 
-def library_source(module) -> dict:
-    """Where the imported ``mvdt_jax`` lives and a SHA-1 of its ``*.py`` files: pins the code that ran
-    even when the working tree differs from ``git_commit``."""
-    import hashlib
-
-    pkg = Path(module.__file__).resolve().parent
-    h = hashlib.sha1()
-    for f in sorted(pkg.rglob("*.py")):
-        h.update(f.relative_to(pkg).as_posix().encode())
-        h.update(f.read_bytes())
-    return {"library_path": str(pkg), "library_sha1": h.hexdigest()[:12]}
-
-
 def matching_bytes(s: SweepSettings, db) -> int:
     """Bytes of the guide arrays the algorithm's matching reads: all of ``db.nbytes("matching")`` for
     MVDT-SI; for SVST-SI (one triangle) the ids, the 6 first-triangle feature columns and the
@@ -337,7 +331,6 @@ def matching_bytes(s: SweepSettings, db) -> int:
 def _identify_fn(s: SweepSettings, db, parity: str):
     """``fn(xy, valid, key) -> mvdt_jax.solvers.Solution`` for the configured algorithm (its registry
     entry, sharing ``db``)."""
-    import mvdt_jax as mj
 
     solver_id = "svst_si" if s.algorithm_id == "svst" else f"mvdt_{s.mode}"
     options = {k: v for k, v in s.options.items() if k not in DATABASE_OPTIONS}
@@ -352,11 +345,6 @@ def _identify_fn(s: SweepSettings, db, parity: str):
 
 def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch=None) -> dict:
     """Simulate and identify one cell; the metrics and timings of its record."""
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
-    import mvdt_jax as mj
 
     t_cell = time.perf_counter()
     key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s.seed), sigma), phi)
@@ -415,7 +403,6 @@ def run_sweep(cfg: DictConfig) -> list[dict]:
     regenerate the report. Returns the records of all the run's cells, in grid order."""
     s = validate(cfg)
     if s.protocol == "camera":
-        import mvdt_jax
         from experiments import camera_cells, camera_report
 
         try:
@@ -440,7 +427,6 @@ def run_sweep(cfg: DictConfig) -> list[dict]:
 
     if todo:
         # a re-run with the same shapes then loads the compiled kernels (its compile_s is the load)
-        from mvdt_jax import compile_cache
 
         compile_cache.enable(s.compilation_cache)
         done.update(_run_cells(s, todo, names, label))
@@ -454,11 +440,6 @@ def run_sweep(cfg: DictConfig) -> list[dict]:
 
 
 def _run_cells(s: SweepSettings, todo, names, label) -> dict:
-    from tqdm import tqdm
-    from tqdm.contrib.logging import logging_redirect_tqdm
-
-    import mvdt_jax as mj
-
     # MVDTConfig and RunOptions fields, plus DATABASE_OPTIONS (passed to build_database instead)
     allowed = sorted(({f.name for f in dataclasses.fields(mj.MVDTConfig)} - {"lam"}) | set(DATABASE_OPTIONS)
                      | set(RUN_FIELDS))
