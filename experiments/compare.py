@@ -40,7 +40,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 import mvdt_jax as mj
-from experiments import compare_tables, records
+from experiments import compare_tables, records, sweep
 from experiments.compare_tables import write_outputs  # noqa: F401  (the app's outputs)
 from experiments.records import library_source
 from mvdt_jax import compile_cache, solvers
@@ -183,14 +183,12 @@ def validate(cfg: DictConfig) -> Settings:
 
 
 def _mags(v, key) -> tuple[float, ...]:
-    v = _plain(v)
-    v = [v] if isinstance(v, int | float) else v
-    if not isinstance(v, list | tuple) or not v:
-        raise CompareError(f"invalid {key}={v!r}: allowed values are a list of magnitudes in [-2, 12]")
-    for x in v:
-        if isinstance(x, bool) or not isinstance(x, int | float) or not -2 <= x <= 12:
-            raise CompareError(f"invalid {key} entry {x!r}: allowed values are magnitudes in [-2, 12]")
-    return tuple(float(x) for x in dict.fromkeys(v))
+    """``depths``, ``limits`` or ``sky_mag`` checked as the sweep checks them (V magnitudes in [2, 12])."""
+    try:
+        out = sweep.check_value(key, v)
+    except sweep.ConfigError as exc:
+        raise CompareError(str(exc)) from exc
+    return out if isinstance(out, tuple) else (out,)
 
 
 def _camera_settings(cfg) -> dict:
