@@ -26,6 +26,7 @@ it; :func:`identify_cascade_stats` also says which stage decided each map.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, replace
 from functools import partial
 from typing import NamedTuple
@@ -34,8 +35,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .attitude import ARCSEC_PER_RAD, Attitude
+from .attitude import ARCSEC_PER_RAD, Attitude, project_catalog
 from .config import REFERENCE_RULES, make_config
+from .geometry import sky_cell_jnp
 from .identify import Identification, _fit, identify, relabel
 from .parity import MIRROR_FLIP
 from .points import check_points
@@ -54,6 +56,11 @@ class CascadeConfig:
     max_focal_error: ... and, where ``focal`` is given, a fitted focal length within this fraction of it;
     fixed_point: ... and labels unchanged by one more relabel round with the fitted camera (module
     docstring);
+    clear_arcsec: ... and no unlabelled valid point within this many arcsec of a catalog star the fitted
+    camera projects into the frame (0: no such test). The relabel radius ``clip(match_k * rms, floor,
+    cap)`` scales with the fit's RMS, so a solution that left out a few stars can be a fixed point of
+    its own smaller radius while the full path, from another hypothesis, labels them too; with no
+    unlabelled point within the cap (300 arcsec) of a star, no radius the full path can use labels more;
     refit: the fixed-point test refits the camera to the labels (one more camera fit per map) instead of
     using the camera stage 1 reported (rebuilt from its quaternion, focal length and centre);
     stage1_refine_rounds: stage 1's fit + relabel rounds. Full improved mode runs ``refine_rounds`` (2):
@@ -64,14 +71,15 @@ class CascadeConfig:
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it).
     """
 
-    stage1_lam: int = 4
-    stage1_verify_top: int = 8
+    stage1_lam: int = 6
+    stage1_verify_top: int = 16
     stage1_reference: str = "centre"
     min_matches: int = 6
     min_fraction: float = 0.0
     max_rms_arcsec: float = 60.0
     max_focal_error: float = 0.01
     fixed_point: bool = True
+    clear_arcsec: float = 300.0
     refit: bool = False
     stage1_refine_rounds: int = 1
     stage1_chunk: int | None = None
@@ -86,6 +94,8 @@ class CascadeConfig:
         if self.stage1_reference not in REFERENCE_RULES or self.stage1_reference == "random":
             raise ValueError("stage1_reference must be 'centre' or 'brightest', "
                              f"got {self.stage1_reference!r}")
+        if not (np.isfinite(self.clear_arcsec) and self.clear_arcsec >= 0):
+            raise ValueError(f"clear_arcsec must be a number >= 0, got {self.clear_arcsec!r}")
         if not 0.0 <= self.min_fraction <= 1.0:
             raise ValueError(f"min_fraction must be in [0, 1], got {self.min_fraction!r}")
         for name in ("max_rms_arcsec", "max_focal_error"):
@@ -99,22 +109,31 @@ class CascadeStats(NamedTuple):
     """Which stage decided each map (host numpy arrays, input order, ``B`` maps).
 
     certified ``[B] bool``: stage 1's result was kept (stage 2 did not run on the map);
-    n_stage2 ``int``: maps that went to stage 2; stage2_batch ``int``: the padded stage-2 batch (0: none).
+    n_stage2 ``int``: maps that went to stage 2; stage2_batch ``int``: the padded stage-2 batch (0: none);
+    stage_s ``(stage 1, certification, stage 2)`` wall seconds with ``profile=True`` (each stage waited
+    for before the next starts; stage 2 includes its gather and scatter), else ``None``.
     """
 
     certified: np.ndarray
     n_stage2: int
     stage2_batch: int
+    stage_s: tuple | None = None
 
 
 def stage2_bucket(m: int, min_bucket: int, b: int) -> int:
-    """The padded stage-2 batch for ``m`` undecided maps of a ``b``-map batch: the next power of two
-    ``>= max(m, min_bucket)``, but never more than ``b`` rounded up to ``min_bucket`` (0 when ``m == 0``)."""
+    """The padded stage-2 batch for ``m`` undecided maps of a ``b``-map batch (0 when ``m == 0``): the
+    smallest of ``min_bucket * (1, 2, 4, 6, 8, 12, 16, 24, ...)`` (powers of two, and from ``6`` on
+    1.5 times one: at most a third of the batch is padding, against half for powers of two alone, and
+    every size from ``4 * min_bucket`` on stays a multiple of two 64-map chunks) that holds ``m``, but
+    never more than ``b`` rounded up to ``min_bucket``."""
     if m <= 0:
         return 0
-    p = max(min_bucket, 1 << (int(m) - 1).bit_length())
     cap = -(-b // min_bucket) * min_bucket
-    return max(m, min(p, cap))
+    units = -(-int(m) // min_bucket)
+    p = 1 << (units - 1).bit_length()  # the power of two >= units
+    if p >= 8 and units <= 3 * p // 4:
+        p = 3 * p // 4
+    return max(int(m), min(p * min_bucket, cap))
 
 
 @partial(jax.jit, static_argnames=("cc", "cfg"))
@@ -131,13 +150,25 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
               & (n_lab.astype(jnp.float32) >= cc.min_fraction * n_valid.astype(jnp.float32))
               & (r.rms_arcsec <= cc.max_rms_arcsec)
               & ((focal0 <= 0) | (jnp.abs(r.focal - focal0) <= cc.max_focal_error * focal0)))
-        if cc.fixed_point:
+        if cc.fixed_point or cc.clear_arcsec > 0:
             att = _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
-            again = relabel(pts, valid, att, db, cfg)
-            ok = ok & jnp.all(again == lab)
+        if cc.fixed_point:
+            ok = ok & jnp.all(relabel(pts, valid, att, db, cfg) == lab)
+        if cc.clear_arcsec > 0:  # no unlabelled point near a catalog star: no larger solution in reach
+            ok = ok & jnp.all((lab >= 0) | ~valid | (_nearest_star_arcsec(pts, att, db) > cc.clear_arcsec))
         return ok
 
     return jax.vmap(one)(xy, valid, centres, focal, res)
+
+
+def _nearest_star_arcsec(xy, att: Attitude, db):
+    """``[N]``: arcsec from each point to the nearest catalog star of the field that the camera ``att``
+    projects in front of it (the candidates :func:`relabel` searches; inf when none)."""
+    cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]  # [F], -1 padding
+    pxy, front = project_catalog(att, db.unit_vectors[jnp.maximum(cand, 0)])
+    d2 = jnp.sum((xy[:, None, :] - pxy[None, :, :]) ** 2, axis=-1)
+    d2 = jnp.where((front & (cand >= 0))[None, :], d2, jnp.inf)
+    return jnp.sqrt(jnp.min(d2, axis=1)) * att.plate_scale_arcsec
 
 
 def _attitude_of(r: Identification) -> Attitude:
@@ -218,7 +249,7 @@ def _scatter(res: Identification, sub: Identification, idx) -> Identification:
 
 def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: CascadeConfig | None = None,
                      key=None, parity: str = "physical", optical_centre=None, focal=None, flux=None,
-                     check: bool = True, return_stats: bool = False, **overrides):
+                     check: bool = True, return_stats: bool = False, profile: bool = False, **overrides):
     """Identify star maps with improved mode through the two-stage cascade (module docstring).
 
     Same inputs and outputs as :func:`mvdt_jax.identify` with ``lam=None, mode="improved"``:
@@ -232,7 +263,8 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
 
     Returns:
         an :class:`~mvdt_jax.identify.Identification` (``[B, ...]``, or one map's fields for ``[N, 2]``);
-        with ``return_stats=True`` the pair ``(Identification, CascadeStats)``.
+        with ``return_stats=True`` the pair ``(Identification, CascadeStats)`` (``profile=True``: the
+        stats carry each stage's wall time; it waits for every stage, so time throughput without it).
     """
     if mode != "improved":
         raise ValueError(f"identify_cascade supports mode='improved' only, got {mode!r}")
@@ -264,10 +296,15 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
     for name in ("chunk", "buckets"):
         if getattr(cc, "stage1_" + name) is not None:
             stage1[name] = getattr(cc, "stage1_" + name)
+    t0 = time.perf_counter()
     res1 = identify(db, xy, valid, lam=cc.stage1_lam, **stage1)
+    if profile:
+        jax.block_until_ready(res1)
+    t1 = time.perf_counter()
     cfg = make_config(None, "improved", **{k: v for k, v in overrides.items()
                                           if k not in ("chunk", "buckets", "devices")})
     cert = certify(db, xy, valid, res1, cc, optical_centre=optical_centre, focal=focal, config=cfg)
+    t2 = time.perf_counter()
     undecided = np.nonzero(~cert)[0]
     m = undecided.size
     p = stage2_bucket(m, cc.min_bucket, b)
@@ -298,7 +335,11 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
             sub["flux"] = got.pop(0)
         res2 = identify(db, sub_xy, sub_valid, lam=None, **sub)
         res = _scatter(res1, res2, idx_j)
-    return _out(res, single, CascadeStats(cert, int(m), int(p)), return_stats)
+    stage_s = None
+    if profile:
+        jax.block_until_ready(res)
+        stage_s = (t1 - t0, t2 - t1, time.perf_counter() - t2)
+    return _out(res, single, CascadeStats(cert, int(m), int(p), stage_s), return_stats)
 
 
 def _out(res, single, stats, return_stats):

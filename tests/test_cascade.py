@@ -100,8 +100,8 @@ def test_all_padding_batch(db12, runs):
 def test_certify_rejects_wrong_plate_scale(db12, runs):
     """A certified map whose given focal length is off by 10 % is no longer certified."""
     st = runs["stats"]
-    res1 = mj.identify(db12, runs["xy"], runs["valid"], lam=4, mode="improved", verify_top=8, refine_rounds=1,
-                       buckets=1, **runs["kw"])
+    res1 = mj.identify(db12, runs["xy"], runs["valid"], lam=CC.stage1_lam, mode="improved",
+                       verify_top=CC.stage1_verify_top, refine_rounds=1, buckets=1, **runs["kw"])
     ok = certify(db12, runs["xy"], runs["valid"], res1, CC, optical_centre=CENTRE)
     np.testing.assert_array_equal(ok, st.certified)
     f = np.asarray(res1.focal)
@@ -114,7 +114,10 @@ def test_stage2_bucket():
     assert stage2_bucket(0, 64, 1000) == 0
     assert stage2_bucket(1, 64, 1000) == 64
     assert stage2_bucket(65, 64, 1000) == 128
-    assert stage2_bucket(600, 64, 1000) == 1024
+    assert stage2_bucket(300, 64, 2048) == 384  # 1.5 x 256
+    assert stage2_bucket(400, 64, 2048) == 512
+    assert stage2_bucket(600, 64, 2048) == 768
+    assert stage2_bucket(600, 64, 1000) == 768
     assert stage2_bucket(900, 64, 900) == 960  # capped at the batch rounded up to min_bucket
     assert stage2_bucket(5, 64, 10) == 64
 

@@ -19,6 +19,10 @@ Sections (each writes rows of one tidy CSV, ``results/tables/perf.csv``, and a p
    every stage (small jitted stage functions built from the public kernels) and the achieved fraction.
 5. **scaling** -- maps/s against batch size, n_max and lambda (+ figures).
 6. **devices** -- the batch sharded over all devices (on a CPU: forced host devices, in a child).
+7. **cascade** -- :func:`mvdt_jax.cascade.identify_cascade` against improved mode λ=N on the same
+   sensor frames (12/16 deg, clean and σ=φ=2): label agreement, success, wrong-ID, maps/s, the maps
+   each stage decides and a stage profile; also ``tables/cascade.md``
+   (``python experiments/bench.py --only cascade`` writes only that table).
 
 Timing rules: every time is a median of repeats after compilation, with ``jax.block_until_ready``
 before the clock is read; the machine may be shared and noisy, so comparisons are ratios measured in
@@ -36,6 +40,7 @@ is the command (``python -m experiments.bench`` runs the same). Nothing here imp
 time: ``--host-devices`` must set ``XLA_FLAGS`` before jax is imported.
 """
 
+from .cascade import section_cascade
 from .cli import SECTIONS, config_from_args, main, parse_args, run, summary, write_outputs
 from .config import CSV_FIELDS, PAPER_DB_BYTES, PAPER_TIME_S, ROOT, TARGETS, BenchConfig, Results, _fmt
 from .devices import section_devices
@@ -66,6 +71,7 @@ __all__ = [
     "measure",
     "parse_args",
     "run",
+    "section_cascade",
     "section_devices",
     "section_limit",
     "section_paper",

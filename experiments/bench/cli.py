@@ -14,6 +14,7 @@ import time
 import traceback
 from pathlib import Path
 
+from .cascade import section_cascade, write_cascade_table
 from .child import _child_main
 from .config import CSV_FIELDS, PAPER_TIME_S, ROOT, TARGETS, BenchConfig, Results, _fmt, _pct, _table
 from .devices import section_devices
@@ -31,8 +32,9 @@ SECTION_FUNCTIONS = {
     "limit": section_limit,
     "scaling": section_scaling,
     "devices": section_devices,
+    "cascade": section_cascade,
 }
-SECTIONS = tuple(SECTION_FUNCTIONS)  # in run order: peer, paper, resources, limit, scaling, devices
+SECTIONS = tuple(SECTION_FUNCTIONS)  # in run order: peer, paper, resources, limit, scaling, devices, cascade
 
 
 def run(cfg: BenchConfig, command: str = "") -> Results:
@@ -66,7 +68,10 @@ def run(cfg: BenchConfig, command: str = "") -> Results:
     for k, v in timings.items():
         res.add("run", "section wall time", k, v, "s")
     res.add("run", "total wall time", "wall_s", env["wall_s"], "s")
-    write_outputs(cfg, res, env, command, jax)
+    if getattr(bench, "cascade_md", None):
+        write_cascade_table(cfg, bench.cascade_md, env, command)
+    if [s for s in SECTIONS if getattr(cfg, s)] != ["cascade"]:  # --only cascade keeps perf.md as it is
+        write_outputs(cfg, res, env, command, jax)
     return res
 
 

@@ -88,6 +88,13 @@ class BenchConfig:
     max_point_s: float = 75.0  # skip a scaling point projected to take longer (noted)
     # 6. devices
     devices: bool = True
+    # 7. cascade (improved mode, sensor frames, every fov): identify_cascade against improved lambda=N
+    cascade: bool = True
+    cascade_batch: int = 2048
+    cascade_noise: tuple = ((0, 0), (2, 2))  # (sigma, phi): false and missing stars per frame
+    cascade_variants: tuple = ({}, {"stage1_lam": 4, "stage1_verify_top": 8})  # CascadeConfig overrides
+    # ({} = the defaults: stage1_lam=6, stage1_verify_top=16)
+    cascade_list: int = 10  # differing maps listed per setting and variant
     # output
     out: str = ""  # '' = the repository (results/tables, results/figures)
     cache_dir: str = ""  # '' = outputs/bench_cache (gitignored): tetra3rs databases
@@ -115,6 +122,8 @@ class BenchConfig:
                 latency_frames=256,
                 db_repeats=1,
                 devices=False,
+                cascade_batch=512,
+                cascade_variants=({},),
             )
         if name == "smoke":  # the test: one compiled shape, tiny batches, no child processes
             return BenchConfig(
@@ -143,6 +152,7 @@ class BenchConfig:
                 devices=False,
                 improved=False,
                 xla_cost=False,
+                cascade=False,
             )
         raise ValueError(f"unknown preset {name!r}: full | quick | smoke")
 

@@ -1,0 +1,174 @@
+"""Section 7: the improved-mode cascade (:func:`mvdt_jax.cascade.identify_cascade`, issue 14) against
+un-cascaded improved mode λ=N on the same sensor-protocol frames, side by side in one run.
+
+Per FOV and (σ, φ): label agreement with the un-cascaded path (every differing map listed), map success
+and wrong-ID rate of both, throughput (repeats interleaved, medians), the fraction of maps stage 1
+decides and a stage profile. Writes ``tables/cascade.md`` (the command at its top) besides its part of
+``perf.md``; a run of this section alone (``--only cascade``) writes only ``cascade.md``.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import ROOT, _fmt, _pct, _table
+from .machine import Bench
+
+CENTRE_PX = 512.0  # the optical centre of the 1024 px sensor frames (experiments/sweep.py)
+
+
+def _frames(bench: Bench, fov, n, sigma, phi, seed):
+    """Sensor frames (``width_px`` px, 0.5 px noise), padding trimmed to the largest frame (multiple of 8,
+    valid points first)."""
+    mj = bench.mj
+    m = mj.simulate(bench.db(fov), seed, n_maps=n, protocol="sensor", sigma=sigma, phi=phi,
+                    width_px=bench.cfg.width_px, noise_px=bench.cfg.noise_px)
+    xy, valid, truth = np.asarray(m.xy), np.asarray(m.valid), np.asarray(m.truth)
+    order = np.argsort(~valid, axis=1, kind="stable")
+    xy = np.take_along_axis(xy, order[..., None], axis=1)
+    valid, truth = np.take_along_axis(valid, order, axis=1), np.take_along_axis(truth, order, axis=1)
+    nm = min(xy.shape[1], max(8, 8 * -(-int(valid.sum(1).max()) // 8)))
+    return xy[:, :nm], valid[:, :nm], truth[:, :nm], m.parity
+
+
+def _interleaved(fns: dict, repeats: int) -> tuple[dict, dict, dict]:
+    """One first call of each (compile), then ``repeats`` rounds calling each in turn, so that every
+    variant sees the same machine load. -> (first-call seconds, steady seconds lists, last outputs)."""
+    import jax
+
+    first, times, outs = {}, {k: [] for k in fns}, {}
+    for k, f in fns.items():
+        t = time.perf_counter()
+        outs[k] = jax.block_until_ready(f())
+        first[k] = time.perf_counter() - t
+    for _ in range(repeats):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            outs[k] = jax.block_until_ready(f())
+            times[k].append(time.perf_counter() - t)
+    return first, times, outs
+
+
+def _map_ok(labels, truth, valid):
+    return np.all((labels == truth) | ~valid, axis=1) & valid.any(axis=1)
+
+
+def section_cascade(bench: Bench):
+    from mvdt_jax.cascade import CascadeConfig, identify_cascade
+
+    cfg, res, mj = bench.cfg, bench.res, bench.mj
+    rows, diff_rows, profile_rows = [], [], []
+    for fov in cfg.fovs:
+        db = bench.db(fov)
+        for k, (sigma, phi) in enumerate(cfg.cascade_noise):
+            xy, valid, truth, parity = _frames(bench, fov, cfg.cascade_batch, sigma, phi, cfg.seed + 3000 + k)
+            b, n = xy.shape[:2]
+            kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX))
+            variants = {"λ=N": None, **{_name(v): CascadeConfig(**v) for v in cfg.cascade_variants}}
+            fns = _callers(mj, identify_cascade, db, xy, valid, kw, variants)
+            first, times, outs = _interleaved(fns, cfg.repeats)
+            full = outs["λ=N"]
+            flab = np.asarray(full.labels)
+            setting = f"{fov:g}°, σ={sigma}, φ={phi}"
+            common = dict(fov=fov, protocol="sensor", mode="improved", lam=None, batch=b, n_max=n)
+            for name in fns:
+                out = outs[name]
+                r, st = (out, None) if name == "λ=N" else out
+                lab = np.asarray(r.labels)
+                ev = mj.evaluate(lab, truth, valid)
+                same = np.all(lab == flab, axis=1)
+                med = statistics.median(times[name])
+                rate = b / med
+                cert = None if st is None else float(st.certified.mean())
+                item = "improved λ=N" if st is None else f"cascade {name}"
+                for metric, value, unit in (("maps_per_s", rate, "1/s"), ("first_call_s", first[name], "s"),
+                                            ("map_success", ev["map_success"], ""),
+                                            ("wrong_id_rate", ev["wrong_id_rate"], ""),
+                                            ("label_agreement", float(same.mean()), ""),
+                                            ("stage1_decided", cert, "")):
+                    if value is not None:
+                        res.add("cascade", item, metric, value, unit, repeats=len(times[name]), **common,
+                                note=f"sigma={sigma} phi={phi}")
+                rate0 = b / statistics.median(times["λ=N"])
+                rows.append([setting, "improved λ=N" if st is None else f"cascade {name}", rate,
+                             f"{rate / rate0:.2f}×", first[name],
+                             "–" if cert is None else f"{100 * cert:.2f} %",
+                             "–" if st is None else f"{st.n_stage2} → {st.stage2_batch}",
+                             f"{100 * same.mean():.3f} %" if st is not None else "–",
+                             f"{100 * ev['map_success']:.2f} %", f"{100 * ev['wrong_id_rate']:.4f} %"])
+                if st is None:
+                    continue
+                ok_c, ok_f = _map_ok(lab, truth, valid), _map_ok(flab, truth, valid)
+                for i in np.nonzero(~same)[0][: cfg.cascade_list]:
+                    verdict = f"{'right' if ok_c[i] else 'wrong'} / {'right' if ok_f[i] else 'wrong'}"
+                    diff_rows.append([setting, name, int(i), "stage 1" if st.certified[i] else "stage 2",
+                                      int(valid[i].sum()),
+                                      f"{int(r.n_matched[i])} / {int(full.n_matched[i])}",
+                                      f"{_fmt(float(r.rms_arcsec[i]))} / {_fmt(float(full.rms_arcsec[i]))}",
+                                      verdict, int((lab[i] != flab[i]).sum())])
+            # the stage profile of each cascade: one more call per variant that waits for every stage
+            for name, cc in variants.items():
+                if cc is None:
+                    continue
+                prof = [identify_cascade(db, xy, valid, cascade=cc, return_stats=True, profile=True, **kw)[1]
+                        for _ in range(cfg.repeats)]
+                s1, sc, s2 = (statistics.median(p.stage_s[j] for p in prof) for j in range(3))
+                total = s1 + sc + s2
+                profile_rows.append([setting, name, s1 * 1e3, sc * 1e3, s2 * 1e3,
+                                     f"{_pct(100 * s1 / total)} / {_pct(100 * sc / total)} / "
+                                     f"{_pct(100 * s2 / total)} %"])
+    head = (f"Frames: `mj.simulate(db, key, {cfg.cascade_batch}, protocol=\"sensor\", sigma=σ, phi=φ, "
+            f"width_px={cfg.width_px}, noise_px={cfg.noise_px})`, padding trimmed to the largest frame; "
+            "both paths called as `identify(db, xy, valid, mode=\"improved\", parity=maps.parity, "
+            "optical_centre=(512, 512))` on host arrays, the cascade as `identify_cascade(db, xy, valid, "
+            "cascade=CascadeConfig(...), ...)`. Each row's time is the median of "
+            f"{cfg.repeats} calls after the first (compile) call, the variants called in turn in every "
+            "round (same load); speed-up against improved λ=N of the same frames in this run. "
+            "\"stage 1 decides\": maps certified by stage 1; \"stage 2\": undecided maps → the padded "
+            "stage-2 batch. Agreement: maps whose labels equal improved λ=N's exactly.\n\n")
+    table = _table(["setting", "path", "maps/s", "speed-up", "first call s", "stage 1 decides",
+                    "stage 2", "labels = λ=N", "map success", "wrong-ID rate"], rows)
+    diffs = ("Every map whose labels differ from improved λ=N (at most "
+             f"{cfg.cascade_list} per setting and variant): none.\n" if not diff_rows else
+             _table(["setting", "cascade", "map", "decided by", "valid pts", "n matched (cascade / λ=N)",
+                     "RMS arcsec (cascade / λ=N)", "map (cascade / λ=N)", "labels differing"], diff_rows))
+    prof = ("Stage profile (`profile=True`: each stage waited for; median of "
+            f"{cfg.repeats} calls; ms per batch of {cfg.cascade_batch}):\n\n"
+            + _table(["setting", "cascade", "stage 1 ms", "certification ms", "stage 2 ms",
+                      "share (1 / cert. / 2)"], profile_rows))
+    body = head + table + "\n" + diffs + "\n" + prof
+    res.section("## 7. Improved-mode cascade against improved λ=N (issue 14)\n\n" + body)
+    bench.cascade_md = body
+
+
+def _callers(mj, identify_cascade, db, xy, valid, kw, variants) -> dict:
+    """The calls timed: improved λ=N, then each cascade variant (``return_stats=True``)."""
+    fns = {"λ=N": lambda: mj.identify(db, xy, valid, lam=None, mode="improved", **kw)}
+    for name, cc in variants.items():
+        if cc is not None:
+            fns[name] = lambda cc=cc: identify_cascade(db, xy, valid, cascade=cc, return_stats=True, **kw)
+    return fns
+
+
+def _name(v: dict) -> str:
+    return "default" if not v else ", ".join(f"{k}={v[k]}" for k in sorted(v))
+
+
+def write_cascade_table(cfg, body: str, env: dict, command: str) -> Path:
+    """``tables/cascade.md`` under ``--out`` (default: the repository's ``results/``)."""
+    base = Path(cfg.out) if cfg.out else ROOT / "results"
+    path = base / "tables" / "cascade.md"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = ("# Improved-mode cascade (experiments/bench/cascade.py, issue 14)\n\n"
+            f"Generated by `{command}` on {env['timestamp']}: {env['cpu_model']}, "
+            f"{env['cpu_count']} logical CPUs, devices "
+            f"{', '.join(env['devices'])}, mvdt_jax at {env['mvdt_jax_tree']}; load average at start "
+            f"{env['loadavg_start']}, at end {env.get('loadavg_end')} (the machine is shared: compare the "
+            f"ratios of one run). Run wall time {env.get('wall_s', 0):.0f} s.\n\n" + body)
+    path.write_text(text)
+    print(f"wrote {path}", flush=True)
+    return path
