@@ -214,13 +214,6 @@ def identify(
     xy,
     valid=None,
     *,
-    scale=None,
-    f_px=None,
-    width_px=None,
-    height_px=None,
-    parity="physical",
-    tol=None,
-    match_tol=None,
     verify_fraction: float = 0.5,
     min_votes: int = 2,
     relabel: bool = True,
@@ -229,6 +222,7 @@ def identify(
     quantum: float = 0.25,
     dense_above: int = 256,
     memory_budget: float = 1.5e8,
+    **geometry,
 ):
     """Identify star maps by geometric voting, given the true camera geometry.
 
@@ -246,8 +240,6 @@ def identify(
     Returns:
         :class:`~mvdt_jax.baselines.common.BaselineResult` (labels are catalog ids, -1 = none).
     """
-    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
-                    match_tol=match_tol)
 
     def solve(geo):
         t = db.tables

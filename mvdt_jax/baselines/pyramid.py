@@ -199,24 +199,16 @@ def identify(
     xy,
     valid=None,
     *,
-    scale=None,
-    f_px=None,
-    width_px=None,
-    height_px=None,
-    parity="physical",
-    tol=None,
-    match_tol=None,
     max_triples: int = 500,
     max_candidates: int = 64,
     min_matches: int = 4,
     time_limit_s: float | None = None,
+    **geometry,
 ):
     """Identify star maps with the Pyramid algorithm (host loop over maps), given the true camera
     geometry (see :func:`mvdt_jax.baselines.common.observed_geometry`). ``max_triples`` bounds the
     search per map; ``time_limit_s`` (optional) per map too. Returns a
     :class:`~mvdt_jax.baselines.common.BaselineResult`."""
-    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
-                    match_tol=match_tol)
 
     def solve(geo):
         b, n = geo.valid.shape

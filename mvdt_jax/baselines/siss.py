@@ -193,13 +193,6 @@ def identify(
     xy,
     valid=None,
     *,
-    scale=None,
-    f_px=None,
-    width_px=None,
-    height_px=None,
-    parity="physical",
-    tol=None,
-    match_tol=None,
     pattern_frac: float = 0.5,
     n_refs: int = 4,
     n_neighbours: int = 16,
@@ -211,12 +204,11 @@ def identify(
     quantum: float = 0.25,
     dense_above: int = 256,
     memory_budget: float = 1.5e8,
+    **geometry,
 ):
     """Identify star maps with SISS (approx.), given the true camera geometry (see
     :func:`mvdt_jax.baselines.common.observed_geometry`). Returns a
     :class:`~mvdt_jax.baselines.common.BaselineResult`."""
-    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
-                    match_tol=match_tol)
 
     def solve(geo):
         t = db.tables

@@ -168,23 +168,15 @@ def identify(
     xy,
     valid=None,
     *,
-    scale=None,
-    f_px=None,
-    width_px=None,
-    height_px=None,
-    parity="physical",
-    tol=None,
-    match_tol=None,
     n_refs: int = 3,
     min_neighbours: int = 3,
     min_matches: int = 4,
     memory_budget: float = 1.5e8,
+    **geometry,
 ):
     """Identify star maps with STOD (approx.), given the true camera geometry (see
     :func:`mvdt_jax.baselines.common.observed_geometry`). Returns a
     :class:`~mvdt_jax.baselines.common.BaselineResult`; ``tries`` = references with a unique match."""
-    geometry = dict(scale=scale, f_px=f_px, width_px=width_px, height_px=height_px, parity=parity, tol=tol,
-                    match_tol=match_tol)
 
     def solve(geo):
         k, cap = db.pattern.shape
