@@ -7,6 +7,28 @@ import pytest
 import mvdt_jax as mj
 from mvdt_jax.catalog import Catalog
 
+MAX_WORKERS = 4  # each worker holds its own JAX and compiled kernels: about 2.5-4.5 GB at its peak
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_cmdline_main(config):
+    """With pytest-xdist installed (the test extra), run on min(cores, MAX_WORKERS) worker processes,
+    a whole test file per worker at a time (--dist loadfile: a file's module fixtures and compiled
+    shapes are made once, and each file's tests run in their order, in one process, as without xdist).
+    Most of the time is XLA compilation, one core per process. An explicit -n, --dist or --tx wins:
+    ``-n 0`` or ``-p no:xdist`` runs everything in this one process (print debugging, a debugger)."""
+    if not config.pluginmanager.hasplugin("xdist") or hasattr(config, "workerinput"):
+        return
+    opt = config.option
+    if opt.numprocesses is None and not opt.tx and not opt.usepdb:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        workers = min(cores, MAX_WORKERS)
+        if workers >= 2 and not opt.collectonly:
+            opt.numprocesses = workers
+    if opt.numprocesses and opt.dist == "no":
+        opt.dist = "loadfile"
+
+
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 # in-process CLI calls would switch on JAX's persistent compilation cache for the whole test session
 os.environ["MVDT_JAX_CACHE_DIR"] = "0"
