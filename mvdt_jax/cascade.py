@@ -34,11 +34,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, PartitionSpec
 
 from .attitude import ARCSEC_PER_RAD, Attitude, project_catalog
 from .config import REFERENCE_RULES, make_config
 from .geometry import sky_cell_jnp
-from .identify import Identification, _fit, identify, relabel
+from .identify import Identification, _fit, identify
 from .parity import MIRROR_FLIP
 from .points import check_points
 
@@ -75,7 +76,7 @@ class CascadeConfig:
     stage1_verify_top: int = 16
     stage1_reference: str = "centre"
     min_matches: int = 6
-    min_fraction: float = 0.0
+    min_fraction: float = 0.5
     max_rms_arcsec: float = 60.0
     max_focal_error: float = 0.01
     fixed_point: bool = True
@@ -136,11 +137,17 @@ def stage2_bucket(m: int, min_bucket: int, b: int) -> int:
     return max(int(m), min(p * min_bucket, cap))
 
 
-@partial(jax.jit, static_argnames=("cc", "cfg"))
-def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: CascadeConfig, cfg):
-    """The certification mask ``[B] bool`` of a stage-1 result (see :func:`certify`)."""
+CERTIFY_CHUNK = 64  # maps per vectorised step of the certification (its [N, F] distances stay in cache)
 
-    def one(xy, valid, centre, focal0, r):
+
+@partial(jax.jit, static_argnames=("cc", "cfg", "n_devices", "chunk"))
+def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: CascadeConfig, cfg,
+             n_devices: int = 1, chunk: int = CERTIFY_CHUNK):
+    """The certification mask ``[B] bool`` of a stage-1 result (see :func:`certify`); ``B`` a multiple
+    of ``n_devices * chunk`` (the batch is split over the devices as :func:`identify` splits it)."""
+
+    def one(a):
+        xy, valid, centre, focal0, r = a
         flip = jnp.where(r.mirrored, jnp.asarray(MIRROR_FLIP), 1.0)
         pts = xy * flip
         lab = jnp.where(r.labels >= 0, lut[jnp.maximum(r.labels, 0)], -1)  # catalog ids -> guide indices
@@ -152,23 +159,40 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
               & ((focal0 <= 0) | (jnp.abs(r.focal - focal0) <= cc.max_focal_error * focal0)))
         if cc.fixed_point or cc.clear_arcsec > 0:
             att = _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
+            again, near = _relabel_near(pts, valid, att, db, cfg)
         if cc.fixed_point:
-            ok = ok & jnp.all(relabel(pts, valid, att, db, cfg) == lab)
+            ok = ok & jnp.all(again == lab)
         if cc.clear_arcsec > 0:  # no unlabelled point near a catalog star: no larger solution in reach
-            ok = ok & jnp.all((lab >= 0) | ~valid | (_nearest_star_arcsec(pts, att, db) > cc.clear_arcsec))
+            ok = ok & jnp.all((lab >= 0) | ~valid | (near > cc.clear_arcsec))
         return ok
 
-    return jax.vmap(one)(xy, valid, centres, focal, res)
+    def run(db, xy, valid, centres, focal, lut, res):
+        return jax.lax.map(one, (xy, valid, centres, focal, res), batch_size=chunk)
+
+    if n_devices <= 1:
+        return run(db, xy, valid, centres, focal, lut, res)
+    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("maps",))
+    spec, rep = PartitionSpec("maps"), PartitionSpec()
+    fn = jax.shard_map(run, mesh=mesh, in_specs=(rep, spec, spec, spec, spec, rep, spec), out_specs=spec,
+                       check_vma=False)
+    return fn(db, xy, valid, centres, focal, lut, res)
 
 
-def _nearest_star_arcsec(xy, att: Attitude, db):
-    """``[N]``: arcsec from each point to the nearest catalog star of the field that the camera ``att``
-    projects in front of it (the candidates :func:`relabel` searches; inf when none)."""
+def _relabel_near(xy, valid, att: Attitude, db, cfg):
+    """:func:`mvdt_jax.identify.relabel` (the same steps, so the same labels ``[N]``) and, from the same
+    distances, the arcsec from each point to the nearest catalog star of the field that the camera
+    ``att`` projects in front of it ``[N]`` (inf for invalid points or none)."""
     cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]  # [F], -1 padding
     pxy, front = project_catalog(att, db.unit_vectors[jnp.maximum(cand, 0)])
-    d2 = jnp.sum((xy[:, None, :] - pxy[None, :, :]) ** 2, axis=-1)
-    d2 = jnp.where((front & (cand >= 0))[None, :], d2, jnp.inf)
-    return jnp.sqrt(jnp.min(d2, axis=1)) * att.plate_scale_arcsec
+    front = front & (cand >= 0)
+    d = jnp.sqrt(jnp.sum((xy[:, None, :] - pxy[None, :, :]) ** 2, axis=-1))
+    d = jnp.where(valid[:, None] & front[None, :], d, jnp.inf)
+    j = jnp.argmin(d, axis=1)
+    dmin = jnp.take_along_axis(d, j[:, None], axis=1)[:, 0]
+    mutual = jnp.argmin(d, axis=0)[j] == jnp.arange(xy.shape[0])
+    tol_arcsec = jnp.clip(cfg.match_k * att.rms_arcsec, cfg.match_floor_arcsec, cfg.match_cap_arcsec)
+    ok = valid & mutual & (dmin * att.plate_scale_arcsec <= tol_arcsec) & att.ok
+    return jnp.where(ok, cand[j], -1), dmin * att.plate_scale_arcsec
 
 
 def _attitude_of(r: Identification) -> Attitude:
@@ -209,8 +233,21 @@ def certify(db, xy, valid, res: Identification, cascade: CascadeConfig | None = 
         centres = np.zeros((b, 2), np.float32)
     focals = np.zeros(b, np.float32) if focal is None else np.broadcast_to(
         np.asarray(focal, np.float32).reshape(-1), (b,))
-    return np.asarray(_certify(db, xy, jnp.asarray(valid, bool), jnp.asarray(centres), jnp.asarray(focals),
-                               _id_lookup(db), res, cc, cfg))
+    n_dev = max(1, min(jax.local_device_count(), b))
+    chunk = min(CERTIFY_CHUNK, -(-b // n_dev))
+    pad = -(-b // (n_dev * chunk)) * n_dev * chunk - b
+    args = (xy, jnp.asarray(valid, bool), jnp.asarray(centres), jnp.asarray(focals), res)
+    if pad:
+        args = _pad_rows(args, pad)
+    ok = _certify(db, *args[:4], _id_lookup(db), args[4], cc, cfg, n_devices=n_dev, chunk=chunk)
+    return np.asarray(ok)[:b]
+
+
+@partial(jax.jit, static_argnames=("pad",))
+def _pad_rows(tree, pad: int):
+    """Every ``[B, ...]`` leaf with ``pad`` zero rows appended (False / 0: never certified)."""
+    return jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)]),
+                                  tree)
 
 
 _LUT_CACHE: dict = {}

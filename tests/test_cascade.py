@@ -140,3 +140,26 @@ def test_zero_maps_and_single_map(db12, runs):
     one = identify_cascade(db12, runs["xy"][0], runs["valid"][0], **runs["kw"])
     assert one.labels.shape == (N,)
     np.testing.assert_array_equal(np.asarray(one.labels), runs["full"].labels[0])
+
+
+@pytest.mark.slow
+def test_relabel_near_is_identify_relabel(db12, runs):
+    """The certification's relabel (which also returns the nearest-star distances) is identify.relabel."""
+    import importlib
+    from dataclasses import replace
+
+    from mvdt_jax.cascade import _id_lookup, _relabel_near
+
+    ident = importlib.import_module("mvdt_jax.identify")
+    cfg = replace(ident.make_config(None, "improved"), known_centre=True)
+    lut = np.asarray(_id_lookup(db12))
+    xy, valid, truth = runs["xy"][:8], runs["valid"][:8], runs["truth"][:8]
+    lab = np.where(truth >= 0, lut[np.maximum(truth, 0)], -1)
+    centre = np.asarray(CENTRE, np.float32)
+
+    def both(x, v, lb):
+        att = ident._fit(x, lb, centre, db12, cfg)
+        return ident.relabel(x, v, att, db12, cfg), _relabel_near(x, v, att, db12, cfg)[0]
+
+    a, b = jax.jit(jax.vmap(both))(xy, valid, lab)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
