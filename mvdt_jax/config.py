@@ -62,7 +62,7 @@ class MVDTConfig:
     skip: bool = False
     skip_window: int = 256
     max_focal_error: float = 0.05
-    known_centre: bool = False  # set by identify() when an optical centre is given
+    known_centre: bool = False  # set by identify() when an optical centre is given (it needs one)
 
     def validate(self):
         if self.lam is not None and (isinstance(self.lam, bool) or not isinstance(self.lam, int | np.integer)

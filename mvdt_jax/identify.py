@@ -615,6 +615,8 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
     overrides, run_overrides = split_options(overrides)
     cfg = replace(config, **overrides) if config is not None else make_config(lam, mode, **overrides)
     cfg = cfg.validate()
+    if cfg.known_centre and optical_centre is None:  # the fit would hold the centre at (0, 0)
+        raise ValueError("known_centre=True needs optical_centre=(x, y); identify sets it when one is given")
     run = replace(run or RunOptions(), **run_overrides)
     if devices is not None:
         run = replace(run, devices=devices)
@@ -657,7 +659,8 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
         raise ValueError("reference='brightest' needs flux= (the brightness of each point)")
     if n == 0 or b == 0:  # nothing to identify: run one empty padded map for the output structure
         res = identify(db, np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), bool), config=cfg, check=False,
-                       run=replace(run, devices=1), parity=parity, flux=np.zeros((1, 1), np.float32))
+                       run=replace(run, devices=1), parity=parity, flux=np.zeros((1, 1), np.float32),
+                       optical_centre=np.zeros(2, np.float32) if cfg.known_centre else None)
         res = jax.tree_util.tree_map(lambda a: jnp.repeat(a, b, axis=0), res)
         res = res._replace(labels=res.labels[:, :n], residual_arcsec=res.residual_arcsec[:, :n])
         return jax.tree_util.tree_map(lambda a: a[0], res) if single else res

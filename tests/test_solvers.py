@@ -129,6 +129,8 @@ def test_run_options_are_separate_and_checked(db12, sensor_maps):
         mj.RunOptions(chunk=0).validate()
     with pytest.raises(ValueError, match="buckets"):
         mj.identify(db12, sensor_maps.xy, sensor_maps.valid, buckets=True)
+    with pytest.raises(ValueError, match="known_centre"):  # the fit would hold the centre at (0, 0)
+        mj.identify(db12, sensor_maps.xy, sensor_maps.valid, known_centre=True)
     xy, valid, parity = sensor_maps.xy, sensor_maps.valid, sensor_maps.parity
     a = mj.identify(db12, xy, valid, parity=parity, run=mj.RunOptions(chunk=2))
     b = mj.identify(db12, xy, valid, parity=parity, chunk=16)
