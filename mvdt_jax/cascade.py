@@ -72,8 +72,8 @@ class CascadeConfig:
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it).
     """
 
-    stage1_lam: int = 6
-    stage1_verify_top: int = 16
+    stage1_lam: int = 4
+    stage1_verify_top: int = 8
     stage1_reference: str = "centre"
     min_matches: int = 6
     min_fraction: float = 0.5

@@ -92,8 +92,8 @@ class BenchConfig:
     cascade: bool = True
     cascade_batch: int = 2048
     cascade_noise: tuple = ((0, 0), (2, 2))  # (sigma, phi): false and missing stars per frame
-    cascade_variants: tuple = ({}, {"stage1_lam": 4, "stage1_verify_top": 8})  # CascadeConfig overrides
-    # ({} = the defaults: stage1_lam=6, stage1_verify_top=16)
+    cascade_variants: tuple = ({}, {"stage1_lam": 6, "stage1_verify_top": 16})  # CascadeConfig overrides
+    # ({} = the defaults: stage1_lam=4, stage1_verify_top=8)
     cascade_list: int = 10  # differing maps listed per setting and variant
     # output
     out: str = ""  # '' = the repository (results/tables, results/figures)
