@@ -78,8 +78,10 @@ class Algo:
     mode: str | None = None
 
 
-# the solvers compared (mvdt_jax.solvers.SOLVERS; SVST-SI is the sweep's)
-ALGORITHMS = {k: Algo(k, e.name, e.family, e.mode) for k, e in solvers.SOLVERS.items() if k != "svst_si"}
+# the solvers compared (mvdt_jax.solvers.SOLVERS; SVST-SI is the sweep's; the cascade has the same labels
+# as mvdt_improved where it certifies a map, and records named as improved mode's would collide)
+ALGORITHMS = {k: Algo(k, e.name, e.family, e.mode) for k, e in solvers.SOLVERS.items()
+              if k not in ("svst_si", "mvdt_cascade")}
 
 
 class CompareError(ValueError):

@@ -1,7 +1,8 @@
 """One interface for every identifier: ``make_solver(name, catalog, fov_deg).solve(maps, camera)``.
 
-Every identifier of the project -- MVDT-SI (faithful, improved), SVST-SI, the four baselines (GMV,
-Pyramid, STOD, SISS) and the two peers (tetra3rs, cedar-solve) -- is one entry of :data:`SOLVERS`.
+Every identifier of the project -- MVDT-SI (faithful, improved, improved through the cascade), SVST-SI,
+the four baselines (GMV, Pyramid, STOD, SISS) and the two peers (tetra3rs, cedar-solve) -- is one entry
+of :data:`SOLVERS`.
 An entry builds a :class:`MapSolver` from a catalog and a FOV (its own database); the solver takes a
 :class:`MapBatch` (the points) and a :class:`MapCamera` (what is known of the camera) and returns a
 :class:`Solution` with the same fields for all, a per-map reason code (:mod:`mvdt_jax.reasons`) among
@@ -166,8 +167,36 @@ class MVDTSolver:
                         np.asarray(res.reason), res)
 
 
-def _mvdt(mode, lam=None, config=None, name="MVDT-SI"):
-    def build(catalog, fov_deg, *, database=None, run=None, check=False, **options):
+@dataclass(frozen=True)
+class CascadeSolver(MVDTSolver):
+    """Improved MVDT-SI λ=N through the two-stage cascade (:func:`mvdt_jax.cascade.identify_cascade`):
+    the same labels as :class:`MVDTSolver` in improved mode where stage 1 certifies a map, the full
+    path elsewhere. ``cascade``: its :class:`mvdt_jax.cascade.CascadeConfig` (``None``: defaults)."""
+
+    cascade: Any = None
+
+    def solve(self, maps: MapBatch, camera: MapCamera) -> Solution:
+        from .cascade import identify_cascade
+
+        camera.validate()
+        extra = {}
+        if camera.centre_px is not None:
+            extra["optical_centre"] = tuple(float(c) for c in camera.centre_px)
+        if camera.focal_px is not None:
+            extra["focal"] = camera.focal_px
+        if maps.flux is not None:
+            extra["flux"] = maps.flux
+        run = {} if self.run is None else {k: v for k, v in vars(self.run).items() if v is not None}
+        res = identify_cascade(self.database, maps.xy, maps.valid, cascade=self.cascade,
+                               key=maps.key if maps.key is not None else 0, parity=camera.parity,
+                               check=self.check, **extra, **run, **self.options)
+        res = jax.block_until_ready(res)
+        return Solution(np.asarray(res.labels), np.asarray(res.n_matched), np.asarray(res.identified),
+                        np.asarray(res.reason), res)
+
+
+def _mvdt(mode, lam=None, config=None, name="MVDT-SI", cls=None):
+    def build(catalog, fov_deg, *, database=None, run=None, check=False, cascade=None, **options):
         options, db_options = split_database_options(options)
         if database is not None and db_options:
             raise ValueError(f"database options {sorted(db_options)} given with a built database")
@@ -175,6 +204,11 @@ def _mvdt(mode, lam=None, config=None, name="MVDT-SI"):
             from .database import build_database
 
             database = build_database(catalog, fov_deg=fov_deg, **db_options)
+        if cls is CascadeSolver:
+            if options.pop("lam", None) is not None:
+                raise ValueError("the cascade runs improved mode with lam=None (λ=N) only")
+            return CascadeSolver(name, database, mode=mode, options=options, run=run, check=check,
+                                 cascade=cascade)
         return MVDTSolver(name, database, mode=mode, lam=options.pop("lam", lam), config=config,
                           options=options, run=run, check=check)
     return build
@@ -286,6 +320,7 @@ def _baseline(name, module):
 SOLVERS: dict[str, SolverEntry] = {
     "mvdt_faithful": SolverEntry("MVDT-SI", "mvdt", _mvdt("faithful"), mode="faithful"),
     "mvdt_improved": SolverEntry("MVDT-SI", "mvdt", _mvdt("improved"), mode="improved"),
+    "mvdt_cascade": SolverEntry("MVDT-SI", "mvdt", _mvdt("improved", cls=CascadeSolver), mode="improved"),
     "svst_si": SolverEntry("SVST-SI", "mvdt", _mvdt("faithful", config=SVST_SI, name="SVST-SI")),
     "gmv": _baseline("GMV", "gmv"),
     "pyramid": _baseline("Pyramid", "pyramid"),

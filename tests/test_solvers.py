@@ -135,3 +135,16 @@ def test_run_options_are_separate_and_checked(db12, sensor_maps):
     a = mj.identify(db12, xy, valid, parity=parity, run=mj.RunOptions(chunk=2))
     b = mj.identify(db12, xy, valid, parity=parity, chunk=16)
     np.testing.assert_array_equal(np.asarray(a.labels), np.asarray(b.labels))
+
+
+@pytest.mark.slow
+def test_cascade_entry_labels_as_improved(db12, sensor_maps):
+    """The cascade entry reports improved mode's labels and reasons on these maps."""
+    camera = _camera(sensor_maps, centre_px=(W_PX / 2, W_PX / 2))
+    maps = MapBatch(sensor_maps.xy, sensor_maps.valid, key=0)
+    full = make_solver("mvdt_improved", None, 12.0, database=db12).solve(maps, camera)
+    cascade = make_solver("mvdt_cascade", None, 12.0, database=db12).solve(maps, camera)
+    np.testing.assert_array_equal(cascade.labels, full.labels)
+    np.testing.assert_array_equal(cascade.reason, full.reason)
+    with pytest.raises(ValueError, match="lam=None"):
+        make_solver("mvdt_cascade", None, 12.0, database=db12, lam=5)
