@@ -36,10 +36,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
-from .attitude import ARCSEC_PER_RAD, Attitude, project_catalog
+from .attitude import ARCSEC_PER_RAD, Attitude
 from .config import REFERENCE_RULES, make_config
-from .geometry import sky_cell_jnp
-from .identify import Identification, _fit, identify
+from .identify import Identification, _fit, identify, relabel_near
 from .parity import MIRROR_FLIP
 from .points import check_points
 
@@ -159,7 +158,7 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
               & ((focal0 <= 0) | (jnp.abs(r.focal - focal0) <= cc.max_focal_error * focal0)))
         if cc.fixed_point or cc.clear_arcsec > 0:
             att = _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
-            again, near = _relabel_near(pts, valid, att, db, cfg)
+            again, near = relabel_near(pts, valid, att, db, cfg)
         if cc.fixed_point:
             ok = ok & jnp.all(again == lab)
         if cc.clear_arcsec > 0:  # no unlabelled point near a catalog star: no larger solution in reach
@@ -176,31 +175,6 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
     fn = jax.shard_map(run, mesh=mesh, in_specs=(rep, spec, spec, spec, spec, rep, spec), out_specs=spec,
                        check_vma=False)
     return fn(db, xy, valid, centres, focal, lut, res)
-
-
-def _relabel_near(xy, valid, att: Attitude, db, cfg):
-    """:func:`mvdt_jax.identify.relabel`'s labels ``[N]`` (the same test: the mutual nearest catalog
-    star of the field within ``clip(match_k * rms, floor, cap)``) and, from the same distances, the
-    arcsec from each point to the nearest catalog star the camera ``att`` projects in front of it
-    ``[N]`` (inf for invalid points or none). The distances are formed per coordinate and the argmins
-    as a min and a first-index min: 2.4x faster than ``relabel`` on 16 deg sensor frames (the same
-    labels; tests/test_cascade.py checks it)."""
-    cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]  # [F], -1 padding
-    pxy, front = project_catalog(att, db.unit_vectors[jnp.maximum(cand, 0)])
-    front = front & (cand >= 0)
-    n, f = xy.shape[0], cand.shape[0]
-    dx = xy[:, 0:1] - pxy[None, :, 0]
-    dy = xy[:, 1:2] - pxy[None, :, 1]
-    d = jnp.where(valid[:, None] & front[None, :], jnp.sqrt(dx * dx + dy * dy), jnp.inf)  # [N, F]
-    dmin = jnp.min(d, axis=1)
-    j = jnp.min(jnp.where(d == dmin[:, None], jnp.arange(f)[None, :], f), axis=1)  # first argmin
-    j = jnp.minimum(j, f - 1)  # (a row of inf: argmin's 0; such a point is not labelled anyway)
-    col = jnp.min(d, axis=0)
-    i_best = jnp.min(jnp.where(d == col[None, :], jnp.arange(n)[:, None], n), axis=0)  # [F]
-    mutual = i_best[j] == jnp.arange(n)
-    tol_arcsec = jnp.clip(cfg.match_k * att.rms_arcsec, cfg.match_floor_arcsec, cfg.match_cap_arcsec)
-    ok = valid & mutual & (dmin * att.plate_scale_arcsec <= tol_arcsec) & att.ok
-    return jnp.where(ok, cand[j], -1), dmin * att.plate_scale_arcsec
 
 
 def _attitude_of(r: Identification) -> Attitude:

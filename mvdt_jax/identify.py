@@ -377,18 +377,32 @@ def _fit(xy, labels, centre, db: GuideDatabase, cfg: MVDTConfig):
 def relabel(xy, valid, att, db: GuideDatabase, cfg: MVDTConfig):
     """Label every point with the catalog star the fitted camera puts nearest to it (mutual nearest,
     so one-to-one), within ``clip(match_k * rms, floor, cap)`` arcsec. -> guide indices ``[N]``."""
+    return relabel_near(xy, valid, att, db, cfg)[0]
+
+
+def relabel_near(xy, valid, att, db: GuideDatabase, cfg: MVDTConfig):
+    """:func:`relabel`'s labels ``[N]`` and, from the same distances, the arcsec from each point to the
+    nearest catalog star the camera ``att`` projects in front of it ``[N]`` (inf for an invalid point or
+    none). The distances are formed per coordinate and the argmins as a min and a first-index min,
+    which XLA runs faster than ``argmin`` over ``[N, F]`` (docs/ALGORITHM.md §13; the same labels as
+    the argmin form, tests/test_cascade.py)."""
     # the catalog stars of the boresight's sky cell (a precomputed list, not a top-k over the catalog)
     cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]  # [F], -1 padding
     pxy, front = project_catalog(att, db.unit_vectors[jnp.maximum(cand, 0)])
     front = front & (cand >= 0)
-    d = jnp.sqrt(jnp.sum((xy[:, None, :] - pxy[None, :, :]) ** 2, axis=-1))
-    d = jnp.where(valid[:, None] & front[None, :], d, jnp.inf)
-    j = jnp.argmin(d, axis=1)
-    dmin = jnp.take_along_axis(d, j[:, None], axis=1)[:, 0]
-    mutual = jnp.argmin(d, axis=0)[j] == jnp.arange(xy.shape[0])
+    n, f = xy.shape[0], cand.shape[0]
+    dx = xy[:, 0:1] - pxy[None, :, 0]
+    dy = xy[:, 1:2] - pxy[None, :, 1]
+    d = jnp.where(valid[:, None] & front[None, :], jnp.sqrt(dx * dx + dy * dy), jnp.inf)  # [N, F]
+    dmin = jnp.min(d, axis=1)
+    j = jnp.min(jnp.where(d == dmin[:, None], jnp.arange(f)[None, :], f), axis=1)  # first argmin
+    j = jnp.minimum(j, f - 1)  # a row of inf (argmin's 0): such a point is not labelled anyway
+    col = jnp.min(d, axis=0)
+    i_best = jnp.min(jnp.where(d == col[None, :], jnp.arange(n)[:, None], n), axis=0)  # [F]
+    mutual = i_best[j] == jnp.arange(n)
     tol_arcsec = jnp.clip(cfg.match_k * att.rms_arcsec, cfg.match_floor_arcsec, cfg.match_cap_arcsec)
     ok = valid & mutual & (dmin * att.plate_scale_arcsec <= tol_arcsec) & att.ok
-    return jnp.where(ok, cand[j], -1)
+    return jnp.where(ok, cand[j], -1), dmin * att.plate_scale_arcsec
 
 
 def _identify_one(xy, valid, draws, camera, db: GuideDatabase, cfg: MVDTConfig):

@@ -142,13 +142,34 @@ def test_zero_maps_and_single_map(db12, runs):
     np.testing.assert_array_equal(np.asarray(one.labels), runs["full"].labels[0])
 
 
+def _relabel_argmin(xy, valid, att, db, cfg):
+    """The mutual-nearest relabel written with argmin over ``[N, F]`` (identify.relabel's earlier form)."""
+    import jax.numpy as jnp
+
+    from mvdt_jax.attitude import project_catalog
+    from mvdt_jax.geometry import sky_cell_jnp
+
+    cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]
+    pxy, front = project_catalog(att, db.unit_vectors[jnp.maximum(cand, 0)])
+    front = front & (cand >= 0)
+    d = jnp.sqrt(jnp.sum((xy[:, None, :] - pxy[None, :, :]) ** 2, axis=-1))
+    d = jnp.where(valid[:, None] & front[None, :], d, jnp.inf)
+    j = jnp.argmin(d, axis=1)
+    dmin = jnp.take_along_axis(d, j[:, None], axis=1)[:, 0]
+    mutual = jnp.argmin(d, axis=0)[j] == jnp.arange(xy.shape[0])
+    tol = jnp.clip(cfg.match_k * att.rms_arcsec, cfg.match_floor_arcsec, cfg.match_cap_arcsec)
+    ok = valid & mutual & (dmin * att.plate_scale_arcsec <= tol) & att.ok
+    return jnp.where(ok, cand[j], -1)
+
+
 @pytest.mark.slow
 def test_relabel_near_is_identify_relabel(db12, runs):
-    """The certification's relabel (which also returns the nearest-star distances) is identify.relabel."""
+    """identify.relabel (per-coordinate distances, min-based argmins) labels as the argmin form does,
+    and relabel_near's first output is relabel."""
     import importlib
     from dataclasses import replace
 
-    from mvdt_jax.cascade import _id_lookup, _relabel_near
+    from mvdt_jax.cascade import _id_lookup
 
     ident = importlib.import_module("mvdt_jax.identify")
     cfg = replace(ident.make_config(None, "improved"), known_centre=True)
@@ -159,7 +180,10 @@ def test_relabel_near_is_identify_relabel(db12, runs):
 
     def both(x, v, lb):
         att = ident._fit(x, lb, centre, db12, cfg)
-        return ident.relabel(x, v, att, db12, cfg), _relabel_near(x, v, att, db12, cfg)[0]
+        return (_relabel_argmin(x, v, att, db12, cfg), ident.relabel(x, v, att, db12, cfg),
+                ident.relabel_near(x, v, att, db12, cfg)[0])
 
-    a, b = jax.jit(jax.vmap(both))(xy, valid, lab)
+    a, b, c = jax.jit(jax.vmap(both))(xy, valid, lab)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(b), np.asarray(c))
+    assert (np.asarray(b) >= 0).sum() > 0.5 * np.asarray(valid).sum()  # most points are labelled
