@@ -57,10 +57,36 @@ def _map_ok(labels, truth, valid):
     return np.all((labels == truth) | ~valid, axis=1) & valid.any(axis=1)
 
 
+def _tetra3rs_row(bench: Bench, fov, xy, valid, truth, parity, rate0, setting) -> list | None:
+    """tetra3rs on the same frames through the solver registry (one process, brightest first with the
+    true magnitudes, as perf.md's "with brightness"): its own solve time summed over the frames (our
+    conversion excluded), best of ``repeats`` runs. ``None`` when tetra3rs is not installed."""
+    mj = bench.mj
+    if not mj.SOLVERS["tetra3rs"].available():
+        return None
+    if fov not in bench.cascade_peers:
+        bench.cascade_peers[fov] = mj.make_solver("tetra3rs", bench.cat, fov, order="brightest")
+    solver = bench.cascade_peers[fov]
+    w = bench.cfg.width_px
+    camera = mj.MapCamera(parity=parity, width_px=w, height_px=w)
+    runs = [solver.solve(mj.MapBatch(xy, valid, truth=truth, key=bench.cfg.seed), camera)
+            for _ in range(bench.cfg.repeats)]
+    own_s = min(float(np.sum(r.detail.solve_ms)) / 1e3 for r in runs)
+    rate = xy.shape[0] / own_s
+    ev = mj.evaluate(runs[-1].labels, truth, valid)
+    solved = float(np.mean(runs[-1].identified))
+    bench.res.add("cascade", "tetra3rs brightest (1 process)", "frames_per_s", rate, "1/s", fov=fov,
+                  protocol="sensor", note=setting)
+    return [setting, f"tetra3rs, brightest first, 1 process ({100 * solved:.1f} % solved)", rate,
+            f"{rate / rate0:.2f}×", "–", "–", "–", "–", f"{100 * ev['map_success']:.2f} %",
+            f"{100 * ev['wrong_id_rate']:.4f} %"]
+
+
 def section_cascade(bench: Bench):
     from mvdt_jax.cascade import CascadeConfig, identify_cascade
 
     cfg, res, mj = bench.cfg, bench.res, bench.mj
+    bench.cascade_peers = getattr(bench, "cascade_peers", {})
     rows, diff_rows, profile_rows = [], [], []
     for fov in cfg.fovs:
         db = bench.db(fov)
@@ -110,6 +136,10 @@ def section_cascade(bench: Bench):
                                       f"{int(r.n_matched[i])} / {int(full.n_matched[i])}",
                                       f"{_fmt(float(r.rms_arcsec[i]))} / {_fmt(float(full.rms_arcsec[i]))}",
                                       verdict, int((lab[i] != flab[i]).sum())])
+            peer = _tetra3rs_row(bench, fov, xy, valid, truth, parity, b / statistics.median(times["λ=N"]),
+                                 setting)
+            if peer is not None:
+                rows.append(peer)
             # the stage profile of each cascade: one more call per variant that waits for every stage
             for name, cc in variants.items():
                 if cc is None:
@@ -129,7 +159,11 @@ def section_cascade(bench: Bench):
             f"{cfg.repeats} calls after the first (compile) call, the variants called in turn in every "
             "round (same load); speed-up against improved λ=N of the same frames in this run. "
             "\"stage 1 decides\": maps certified by stage 1; \"stage 2\": undecided maps → the padded "
-            "stage-2 batch. Agreement: maps whose labels equal improved λ=N's exactly.\n\n")
+            "stage-2 batch. Agreement: maps whose labels equal improved λ=N's exactly. tetra3rs: the same "
+            "frames through `mj.make_solver(\"tetra3rs\", cat, fov, order=\"brightest\")` (brightness from "
+            "the true magnitudes), one process, its own solve time summed over the frames (best of "
+            f"{cfg.repeats} runs); its map success counts a frame right only when every detection is "
+            "labelled right, and tetra3rs labels only the stars it matched.\n\n")
     table = _table(["setting", "path", "maps/s", "speed-up", "first call s", "stage 1 decides",
                     "stage 2", "labels = λ=N", "map success", "wrong-ID rate"], rows)
     diffs = ("Every map whose labels differ from improved λ=N (at most "
