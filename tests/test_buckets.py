@@ -67,6 +67,7 @@ def test_buckets_give_the_unbucketed_labels(db12, ragged, lam):
     assert np.all(valid[np.flatnonzero(hit), three.ref_index[hit]])  # reference indices in input order
 
 
+@pytest.mark.slow  # bucketed labels: also test_buckets_give_the_unbucketed_labels (slow)
 def test_bucketed_batch_equals_single_maps(db12, ragged):
     xy, valid = ragged
     batch = _np(mj.identify(db12, xy, valid, buckets=3, chunk=4))

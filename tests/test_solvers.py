@@ -31,7 +31,13 @@ def _check_solution(sol, maps):
     np.testing.assert_array_equal(sol.n_matched, (sol.labels >= 0).sum(1))
 
 
-@pytest.mark.parametrize("solver_id", [k for k, e in SOLVERS.items() if e.family != "peer"])
+# one entry per family in the fast tier (its kernels are tested on their own elsewhere); all in the slow one
+FAST_ENTRIES = ("mvdt_improved", "gmv")
+
+
+@pytest.mark.parametrize("solver_id", [
+    k if k in FAST_ENTRIES else pytest.param(k, marks=pytest.mark.slow)
+    for k, e in SOLVERS.items() if e.family != "peer"])
 def test_every_entry_solves_sensor_maps(solver_id, contest, db12, sensor_maps):
     """Every MVDT-SI and baseline entry, on the same frames through the same call: labels of the right
     shape, a reason per map that agrees with ``identified``, and most stars right."""
@@ -73,29 +79,31 @@ def test_mvdt_entry_is_identify(db12, sensor_maps):
 
 
 def test_reason_codes_say_which_test_failed(db12, sensor_maps):
-    """Each of improved mode's tests, made to fail, gives its own code; too few points give 'no
-    hypothesis'."""
+    """A wrong plate scale gives its own code; too few points give 'no hypothesis' (one compiled
+    configuration; the residual and match-count codes: the slow test below)."""
     xy, valid = sensor_maps.xy, np.asarray(sensor_maps.valid).copy()
-    centre = (W_PX / 2, W_PX / 2)
-    common = dict(mode="improved", parity=sensor_maps.parity, optical_centre=centre)
-    ok = mj.identify(db12, xy, valid, **common)
-    assert np.asarray(ok.identified).all()
+    common = dict(mode="improved", parity=sensor_maps.parity, optical_centre=(W_PX / 2, W_PX / 2))
     f = np.asarray(sensor_maps.info["f_px"])
-    cases = {
-        reasons.PLATE_SCALE: dict(focal=1.5 * f),
-        reasons.RESIDUAL: dict(max_rms_arcsec=1e-3),
-        reasons.TOO_FEW_MATCHES: dict(min_matches=10_000),
-    }
-    for code, kw in cases.items():
-        res = mj.identify(db12, xy, valid, **common, **kw)
-        assert np.all(np.asarray(res.reason) == code), (reasons.REASONS[code], np.asarray(res.reason))
-        assert not np.asarray(res.identified).any()
+    ok = mj.identify(db12, xy, valid, focal=f, **common)
+    assert np.asarray(ok.identified).all() and np.all(np.asarray(ok.reason) == reasons.IDENTIFIED)
+    res = mj.identify(db12, xy, valid, focal=1.5 * f, **common)
+    assert np.all(np.asarray(res.reason) == reasons.PLATE_SCALE) and not np.asarray(res.identified).any()
     few = valid & (np.cumsum(valid, axis=1) <= 3)  # 3 valid points: no double triangle
-    res = mj.identify(db12, xy, few, **common)
+    res = mj.identify(db12, xy, few, focal=f, **common)
     assert np.all(np.asarray(res.reason) == reasons.NO_HYPOTHESIS)
     assert list(reasons.reason_names([0, 4])) == ["identified", "plate scale"]
     with pytest.raises(ValueError):
         reasons.reason_names([7])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("code, option", [(reasons.RESIDUAL, dict(max_rms_arcsec=1e-3)),
+                                          (reasons.TOO_FEW_MATCHES, dict(min_matches=10_000))])
+def test_reason_codes_of_the_rejection_limits(db12, sensor_maps, code, option):
+    res = mj.identify(db12, sensor_maps.xy, sensor_maps.valid, mode="improved", parity=sensor_maps.parity,
+                      optical_centre=(W_PX / 2, W_PX / 2), **option)
+    assert np.all(np.asarray(res.reason) == code), (reasons.REASONS[code], np.asarray(res.reason))
+    assert not np.asarray(res.identified).any()
 
 
 def test_bad_solver_requests(contest, sensor_maps):
@@ -121,7 +129,7 @@ def test_pad_to_adds_empty_maps(sensor_maps):
 
 def test_run_options_are_separate_and_checked(db12, sensor_maps):
     """Chunk width and buckets are run options (not MVDTConfig fields), validated, with the mode's
-    defaults; a different chunk gives the same labels on these maps."""
+    defaults."""
     assert "chunk" not in {f for f in mj.MVDTConfig.__dataclass_fields__}
     assert mj.RunOptions().resolved("improved") == mj.RunOptions(chunk=64, buckets=2)
     assert mj.RunOptions().resolved("faithful") == mj.RunOptions(chunk=16, buckets=3)
@@ -131,6 +139,10 @@ def test_run_options_are_separate_and_checked(db12, sensor_maps):
         mj.identify(db12, sensor_maps.xy, sensor_maps.valid, buckets=True)
     with pytest.raises(ValueError, match="known_centre"):  # the fit would hold the centre at (0, 0)
         mj.identify(db12, sensor_maps.xy, sensor_maps.valid, known_centre=True)
+
+
+@pytest.mark.slow
+def test_chunk_changes_no_label(db12, sensor_maps):
     xy, valid, parity = sensor_maps.xy, sensor_maps.valid, sensor_maps.parity
     a = mj.identify(db12, xy, valid, parity=parity, run=mj.RunOptions(chunk=2))
     b = mj.identify(db12, xy, valid, parity=parity, chunk=16)
