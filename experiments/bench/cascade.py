@@ -82,12 +82,46 @@ def _tetra3rs_row(bench: Bench, fov, xy, valid, truth, parity, rate0, setting) -
             f"{100 * ev['wrong_id_rate']:.4f} %"]
 
 
+def _latency_rows(bench: Bench, fov, xy, valid, truth, parity, setting, identify_cascade, repeats=30) -> list:
+    """Single-frame latency after compilation: the public ``identify`` (improved λ=N) and the cascade on
+    one frame at a time (``devices=1``, the frames of the batch in turn), median of ``repeats`` calls; and
+    tetra3rs's own median solve time per frame on the batch (``None`` rows dropped when not installed)."""
+    import jax
+
+    mj = bench.mj
+    db = bench.db(fov)
+    kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX), devices=1)
+    calls = {"improved λ=N, identify": lambda i: mj.identify(db, xy[i], valid[i], mode="improved", **kw),
+             "cascade default": lambda i: identify_cascade(db, xy[i], valid[i], **kw)}
+    rows = []
+    for name, f in calls.items():
+        jax.block_until_ready(f(0))
+        ts = []
+        for i in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(f(i % xy.shape[0]))
+            ts.append(time.perf_counter() - t)
+        ms = 1e3 * statistics.median(ts)
+        bench.res.add("cascade", name, "latency_ms", ms, "ms", fov=fov, protocol="sensor", note=setting)
+        rows.append([setting, name, ms])
+    peer = bench.cascade_peers.get(fov)
+    if peer is not None:
+        w = bench.cfg.width_px
+        r = peer.solve(mj.MapBatch(xy, valid, truth=truth, key=bench.cfg.seed),
+                       mj.MapCamera(parity=parity, width_px=w, height_px=w))
+        ms = float(np.median(r.detail.solve_ms))
+        bench.res.add("cascade", "tetra3rs brightest (1 process)", "latency_ms", ms, "ms", fov=fov,
+                      protocol="sensor", note=setting)
+        rows.append([setting, "tetra3rs, brightest first (its own solve time, median)", ms])
+    return rows
+
+
 def section_cascade(bench: Bench):
     from mvdt_jax.cascade import CascadeConfig, identify_cascade
 
     cfg, res, mj = bench.cfg, bench.res, bench.mj
     bench.cascade_peers = getattr(bench, "cascade_peers", {})
-    rows, diff_rows, profile_rows = [], [], []
+    rows, diff_rows, profile_rows, latency_rows = [], [], [], []
     for fov in cfg.fovs:
         db = bench.db(fov)
         for k, (sigma, phi) in enumerate(cfg.cascade_noise):
@@ -140,6 +174,8 @@ def section_cascade(bench: Bench):
                                  setting)
             if peer is not None:
                 rows.append(peer)
+            if (sigma, phi) == (0, 0):
+                latency_rows += _latency_rows(bench, fov, xy, valid, truth, parity, setting, identify_cascade)
             # the stage profile of each cascade: one more call per variant that waits for every stage
             for name, cc in variants.items():
                 if cc is None:
@@ -174,7 +210,10 @@ def section_cascade(bench: Bench):
             f"{cfg.repeats} calls; ms per batch of {cfg.cascade_batch}):\n\n"
             + _table(["setting", "cascade", "stage 1 ms", "certification ms", "stage 2 ms",
                       "share (1 / cert. / 2)"], profile_rows))
-    body = head + table + "\n" + diffs + "\n" + prof
+    lat = ("Single-frame latency after compilation (one frame per call, `devices=1`, median of 30 calls "
+           "over the batch's frames in turn; the public call, host checks and transfers included; issue "
+           "14's target is 0.2 ms):\n\n" + _table(["setting", "path", "ms per frame"], latency_rows))
+    body = head + table + "\n" + diffs + "\n" + prof + "\n" + lat
     res.section("## 7. Improved-mode cascade against improved λ=N (issue 14)\n\n" + body)
     bench.cascade_md = body
 
