@@ -40,7 +40,7 @@ from .attitude import ARCSEC_PER_RAD, Attitude
 from .config import REFERENCE_RULES, make_config
 from .identify import Identification, _fit, identify, relabel_near
 from .parity import MIRROR_FLIP
-from .points import check_points
+from .points import as_batch, check_points
 
 
 @dataclass(frozen=True)
@@ -290,13 +290,7 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
     cc = (cascade or CascadeConfig()).validate()
     if "lam" in overrides or "config" in overrides:
         raise ValueError("identify_cascade runs lam=None improved mode: pass stage-1 options in cascade=")
-    if check:
-        xy, valid, single = check_points(xy, valid)
-    else:
-        single = np.ndim(xy) == 2
-        xy = np.asarray(xy, np.float32)[None] if single else np.asarray(xy, np.float32)
-        valid = (np.ones(xy.shape[:2], bool) if valid is None
-                 else np.asarray(valid, bool).reshape(xy.shape[:2]))
+    xy, valid, single = check_points(xy, valid) if check else as_batch(xy, valid, np)
     b, n = xy.shape[:2]
     if flux is not None:
         flux = np.asarray(flux, np.float32).reshape(b, n)

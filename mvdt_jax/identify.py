@@ -52,7 +52,7 @@ from .database import GuideDatabase
 from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle, nearest_neighbours
 from .geometry import sky_cell_jnp, standardise_jnp
 from .parity import MIRROR_FLIP, PARITIES, choose_parity, mark_mirrored, resolve_parity  # noqa: F401
-from .points import check_points, pad_batch, trim_batch  # noqa: F401
+from .points import as_batch, check_points, pad_batch, trim_batch  # noqa: F401
 
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
 # the camera fit frees the optical centre only with this many labelled stars: with fewer (a first fit
@@ -641,13 +641,7 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
                          optical_centre=optical_centre, focal=focal, flux=flux)
                 for p in ("physical", "mirrored")]
         return choose_parity(*both)
-    if check:
-        xy, valid, single = check_points(xy, valid)
-    else:
-        single = jnp.ndim(xy) == 2
-        xy = jnp.asarray(xy, jnp.float32)[None] if single else jnp.asarray(xy, jnp.float32)
-        valid = (jnp.ones(xy.shape[:2], bool) if valid is None
-                 else jnp.asarray(valid, bool).reshape(xy.shape[:2]))
+    xy, valid, single = check_points(xy, valid) if check else as_batch(xy, valid, jnp)
     mirrored = parity == "mirrored"
     flip = MIRROR_FLIP if mirrored else np.ones(2, np.float32)
     if mirrored:

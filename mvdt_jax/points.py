@@ -46,6 +46,17 @@ def check_points(xy, valid=None):
     return xy, valid, single
 
 
+
+def as_batch(xy, valid=None, xp=np):
+    """``(xy [B, N, 2] float32, valid [B, N] bool, single_map)`` without :func:`check_points`' checks:
+    a single map ``[N, 2]`` gains the batch axis, ``valid=None`` means all points. ``xp``: ``numpy``
+    (host arrays) or ``jax.numpy`` (device arrays stay on the device)."""
+    single = xp.ndim(xy) == 2
+    xy = xp.asarray(xy, xp.float32)
+    xy = xy[None] if single else xy
+    valid = xp.ones(xy.shape[:2], bool) if valid is None else xp.asarray(valid, bool).reshape(xy.shape[:2])
+    return xy, valid, single
+
 # padding and trimming as one small compiled program each: done eagerly, each of their 3 + 18 array
 # operations would be compiled anew for every new batch size (docs/ALGORITHM.md §11)
 @partial(jax.jit, static_argnames=("pad",))

@@ -149,8 +149,10 @@ class MVDTSolver:
     def database_bytes(self) -> int:
         return int(self.database.nbytes("matching"))
 
-    def solve(self, maps: MapBatch, camera: MapCamera) -> Solution:
-        camera.validate()
+    def _told(self, maps: MapBatch, camera: MapCamera) -> dict:
+        """identify's keywords for what the camera and the maps say: the optical centre, the focal
+        length (improved mode checks the plate scale against it; faithful mode has no use for it) and
+        the points' flux."""
         extra = {}
         if camera.centre_px is not None:
             extra["optical_centre"] = tuple(float(c) for c in camera.centre_px)
@@ -158,6 +160,11 @@ class MVDTSolver:
             extra["focal"] = camera.focal_px
         if maps.flux is not None:
             extra["flux"] = maps.flux
+        return extra
+
+    def solve(self, maps: MapBatch, camera: MapCamera) -> Solution:
+        camera.validate()
+        extra = self._told(maps, camera)
         key = maps.key if maps.key is not None else 0
         kw = {"config": self.config} if self.config is not None else {"lam": self.lam, "mode": self.mode}
         res = identify(self.database, maps.xy, maps.valid, key=key, parity=camera.parity, check=self.check,
@@ -179,13 +186,7 @@ class CascadeSolver(MVDTSolver):
         from .cascade import identify_cascade
 
         camera.validate()
-        extra = {}
-        if camera.centre_px is not None:
-            extra["optical_centre"] = tuple(float(c) for c in camera.centre_px)
-        if camera.focal_px is not None:
-            extra["focal"] = camera.focal_px
-        if maps.flux is not None:
-            extra["flux"] = maps.flux
+        extra = self._told(maps, camera)
         run = {} if self.run is None else {k: v for k, v in vars(self.run).items() if v is not None}
         res = identify_cascade(self.database, maps.xy, maps.valid, cascade=self.cascade,
                                key=maps.key if maps.key is not None else 0, parity=camera.parity,
