@@ -3,8 +3,8 @@
 and the database's own options (depth, skip ranks) are :func:`mvdt_jax.build_database`'s.
 
 Run options change how many maps are vectorised at once and which compiled kernel runs them, not
-what is computed for a map: improved-mode labels were checked identical for chunk 16, 32 and 64 on
-1,536 sensor frames (docs/ALGORITHM.md §11).
+what is computed for a map (the check of improved-mode labels across chunk widths: docs/ALGORITHM.md
+§11).
 """
 
 from __future__ import annotations
