@@ -6,7 +6,7 @@ compiled once per ``(B, N)`` and configuration; with size buckets (:func:`_map_c
 runs the copy compiled for the smallest padding that holds its maps' valid points.
 
 Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, translation):
-1. 4 nearest valid neighbours of every point ``[N, 4]``.
+1. 4 nearest valid neighbours of every reference ``[R, 4]`` (step 2 chooses the references).
 2. references ``[R]``: all valid points (``lam=None`` or ``N <= lam``) or ``lam`` of them chosen at
    random (faithful) / nearest the centroid first (``reference="centre"``) / brightest first
    (``reference="brightest"``, with ``identify(..., flux=...)``).
@@ -153,14 +153,20 @@ def select_references(xy, valid, key, n_refs: int, rule: str, draws=None):
     return ref, valid[ref]
 
 
-def view_features(xy, nbr, nbr_ok, nbr_d2, ref, ref_ok, n_valid, views: int, triangles: int):
-    """Features ``[R, V, C]`` and their mask ``[R, V]`` (``C`` = 12, or 6 for one triangle)."""
+def view_features(xy, nbr, nbr_ok, nbr_d2, ref, ref_ok, n_valid, views: int, triangles: int,
+                  per_reference: bool = False):
+    """Features ``[R, V, C]`` and their mask ``[R, V]`` (``C`` = 12, or 6 for one triangle).
+
+    ``nbr``, ``nbr_ok``, ``nbr_d2``: :func:`nearest_neighbours` of every point ``[N, 4]`` or, with
+    ``per_reference``, of the references only ``[R, 4]`` (row ``i`` for ``ref[i]``)."""
     cols, _ = _feature_columns(triangles)
+    rows = jnp.arange(ref.shape[0]) if per_reference else ref
+    nbr, nbr_ok, nbr_d2 = nbr[rows], nbr_ok[rows], nbr_d2[rows]
     feats, oks = [], []
     for j in range(views):
-        f = double_triangle(xy[ref], xy[nbr[ref, j]], xy[nbr[ref, j + 1]], xy[nbr[ref, j + 2]])
+        f = double_triangle(xy[ref], xy[nbr[:, j]], xy[nbr[:, j + 1]], xy[nbr[:, j + 2]])
         need = j + 2 if triangles == 2 else j + 1
-        ok = ref_ok & nbr_ok[ref, need] & (nbr_d2[ref, j] > 0) & (n_valid >= 4)
+        ok = ref_ok & nbr_ok[:, need] & (nbr_d2[:, j] > 0) & (n_valid >= 4)
         feats.append(f[:, cols])
         oks.append(ok)
     return jnp.stack(feats, axis=1), jnp.stack(oks, axis=1)
@@ -318,10 +324,12 @@ def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
     ``draws [N]``: the uniform numbers that rank the points for a random reference choice."""
     n = xy.shape[0]
     n_valid = jnp.sum(valid)
-    nbr, nbr_ok, nbr_d2 = nearest_neighbours(xy, valid, 4)
     n_refs = n if cfg.lam is None else min(cfg.lam, n)
     ref, ref_ok = select_references(xy, valid, None, n_refs, cfg.reference, draws=draws)
-    f, f_ok = view_features(xy, nbr, nbr_ok, nbr_d2, ref, ref_ok, n_valid, cfg.views, cfg.triangles)
+    # the references' neighbours only ([R, N] distances; with every point a reference, ref = arange(N))
+    nbr, nbr_ok, nbr_d2 = nearest_neighbours(xy, valid, 4, rows=ref)
+    f, f_ok = view_features(xy, nbr, nbr_ok, nbr_d2, ref, ref_ok, n_valid, cfg.views, cfg.triangles,
+                            per_reference=True)
     r_, v_ = f.shape[0], f.shape[1]
     f = f.reshape(r_ * v_, -1)
     f_ok = f_ok.reshape(-1)
@@ -338,16 +346,17 @@ def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
         s = jnp.concatenate([s, jnp.where(f_ok[:, None], s_skip, jnp.inf)], axis=1)
     c_ = kbest.shape[1]
     # hypotheses, ordered (reference, view, candidate)
-    hyp_ref = jnp.repeat(ref, v_ * c_)  # observed index of M0
+    hyp_row = jnp.repeat(jnp.arange(r_), v_ * c_)  # the reference's row of nbr
+    hyp_ref = ref[hyp_row]  # observed index of M0
     hyp_view = jnp.tile(jnp.repeat(jnp.arange(v_), c_), r_)  # 0 -> M1 is the auxiliary, 1 -> M2
     hyp_ok = jnp.repeat(f_ok, c_) & jnp.isfinite(s.reshape(-1))
     kbest, s = kbest.reshape(-1), s.reshape(-1)
     hyp_axy = aux_xy.reshape(-1, 2) if skip else jnp.zeros((kbest.shape[0], 2), f.dtype)
     if 0 < cfg.verify_top < kbest.shape[0]:  # verify only the hypotheses with the smallest s
         _, top = jax.lax.top_k(-jnp.where(hyp_ok, s, jnp.inf), cfg.verify_top)
-        hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy = (
-            a[top] for a in (hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy))
-    hyp_aux = nbr[hyp_ref, hyp_view]
+        hyp_row, hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy = (
+            a[top] for a in (hyp_row, hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy))
+    hyp_aux = nbr[hyp_row, hyp_view]
     labels, r, v_cert, offset = jax.vmap(
         lambda o, a, g, axy: verify(xy, valid, o, a, g, db, cfg.box, cfg.strip, axy if skip else None))(
         hyp_ref, hyp_aux, kbest, hyp_axy)

@@ -1,5 +1,6 @@
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from mvdt_jax.features import double_triangle, double_triangle_np, nearest_neighbours
 
@@ -50,3 +51,37 @@ def test_nearest_neighbours_masks_padding():
 def test_nearest_neighbours_fewer_points_than_k():
     idx, ok, _ = nearest_neighbours(jnp.zeros((2, 2)), jnp.array([True, True]), 4)
     assert idx.shape == (2, 4) and np.asarray(ok).sum() == 2
+
+
+def _neighbours_np(xy, valid, k):
+    """NumPy reference: for each point, the k nearest other valid points by a stable sort (ties: lower
+    index), ok False / index 0 / inf beyond the valid ones."""
+    n = len(xy)
+    idx, ok, d2 = np.zeros((n, k), np.int64), np.zeros((n, k), bool), np.full((n, k), np.inf)
+    for i in range(n):
+        d = np.sum((xy - xy[i]) ** 2, axis=1).astype(np.float32)
+        d[~valid | (np.arange(n) == i) | ~valid[i]] = np.inf
+        order = np.argsort(d, kind="stable")[:k]
+        m = np.isfinite(d[order])
+        idx[i, : m.sum()], ok[i, : m.sum()], d2[i, : m.sum()] = order[m], True, d[order][m]
+    return idx, ok, d2
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nearest_neighbours_match_numpy_with_ties_and_rows(seed):
+    rng = np.random.default_rng(seed)
+    n = 12
+    xy = rng.integers(0, 4, (n, 2)).astype(np.float32)  # a 4 x 4 grid: many equal distances
+    valid = rng.uniform(size=n) < 0.8
+    ref_idx, ref_ok, ref_d2 = _neighbours_np(xy, valid, 4)
+    idx, ok, d2 = (np.asarray(a) for a in nearest_neighbours(jnp.asarray(xy), jnp.asarray(valid), 4))
+    np.testing.assert_array_equal(ok, ref_ok)
+    np.testing.assert_array_equal(np.where(ok, idx, -1), np.where(ref_ok, ref_idx, -1))
+    np.testing.assert_array_equal(idx[~ok], 0)
+    np.testing.assert_array_equal(d2, ref_d2.astype(np.float32))
+    rows = np.array([5, 0, 11])
+    r_idx, r_ok, r_d2 = (np.asarray(a) for a in nearest_neighbours(jnp.asarray(xy), jnp.asarray(valid), 4,
+                                                                   rows=jnp.asarray(rows)))
+    np.testing.assert_array_equal(r_idx, idx[rows])
+    np.testing.assert_array_equal(r_ok, ok[rows])
+    np.testing.assert_array_equal(r_d2, d2[rows])
