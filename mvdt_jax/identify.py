@@ -32,10 +32,10 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
 
 from . import reasons
 from .attitude import fit_attitude_one, project_catalog
+from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
 from .config import (  # noqa: F401  (re-exported: the public names of the configuration)
     IMPROVED,
     MATCHERS,
@@ -421,9 +421,10 @@ def _identify_one(xy, valid, draws, camera, db: GuideDatabase, cfg: MVDTConfig):
     return _finish_one(xy, valid, camera, _hypotheses(xy, valid, draws, db, cfg), db, cfg)
 
 
-def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig):
+def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig, with_camera: bool = False):
     """The camera fit (and improved mode's relabelling and rejection) of one map given its winning
-    hypothesis ``hyp`` (from :func:`_hypotheses`) -> :class:`Identification`."""
+    hypothesis ``hyp`` (from :func:`_hypotheses`) -> :class:`Identification`; with ``with_camera`` the
+    triple (Identification, accepted guide indices ``[N]`` (-1 none), the fitted :class:`Attitude`)."""
     centre, focal0 = camera[:2], camera[2]
     lab = hyp["labels"]
     att = _fit(xy, lab, centre, db, cfg)
@@ -449,7 +450,7 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
     out = jnp.where(lab >= 0, db.ids[jnp.maximum(lab, 0)], -1).astype(jnp.int32)
     solved = accepted & att.ok
     nan = jnp.float32(jnp.nan)
-    return Identification(
+    res = Identification(
         labels=out,
         n_matched=jnp.sum(out >= 0).astype(jnp.int32),
         score=hyp["score"].astype(jnp.float32),
@@ -471,6 +472,7 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
         reason=reason.astype(jnp.int32),
         mirrored=jnp.bool_(False),
     )
+    return (res, lab, att) if with_camera else res
 
 
 def size_buckets(n: int, buckets: int) -> tuple:
@@ -516,28 +518,14 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, 
     b, n = xy.shape[:2]
     chunk = min(run.chunk, b)
     one = partial(_identify_one, db=db, cfg=cfg)
-    if cfg.reference == "brightest" and cfg.lam is not None and cfg.lam < n:
-        # brightest first: the flux scaled into [-1, 0] per map, so invalid points (2.0) stay last
-        f = jnp.where(valid, flux.astype(xy.dtype), 0.0)
-        draws = -f / jnp.maximum(jnp.max(f, axis=1, keepdims=True), jnp.finfo(xy.dtype).tiny)
-    elif cfg.lam is None or cfg.reference != "random" or cfg.lam >= n:
-        draws = jnp.zeros((b, n), xy.dtype)  # unused: no random choice
-    else:
-        draws = jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
+    draws = reference_draws(xy, valid, keys, flux, cfg)
     # each bucket's kernel costs a compile; it pays only with several chunks per bucket to run
     n_chunks = b // chunk
     use = n_chunks >= BUCKET_MIN_CHUNKS * run.buckets or (b >= BUCKET_MIN_MAPS and n_chunks >= run.buckets)
     sizes = size_buckets(n, run.buckets) if use else (n,)
     if len(sizes) == 1:
         return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
-    point_order = jnp.argsort(~valid, axis=1, stable=True)  # [B, N]: valid points first, order kept
-    n_valid = jnp.sum(valid, axis=1)
-    map_order = jnp.argsort(n_valid, stable=True)  # [B]
-    perm = point_order[map_order]
-    take = jax.vmap(lambda a, i: a[i])
-    args = (take(xy[map_order], perm), take(valid[map_order], perm), take(draws[map_order], perm),
-            centres[map_order])
-    args = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]), args)
+    args, perm, map_order = sort_into_chunks((xy, valid, draws), centres, valid, chunk)
     size_arr = jnp.array(sizes)
 
     hyp_one = partial(_hypotheses, db=db, cfg=cfg)
@@ -560,35 +548,31 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, 
         # bucket ran faster but added its compile time to every bucket (docs/ALGORITHM.md §11)
         return finish(a[0], a[1], a[3], hyp)
 
-    res = jax.lax.map(one_chunk, args)
-    res = jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), res)
-    # back to input order: the chunk's point p is input point perm[p]; map i is input map map_order[i]
-    labels = jnp.full((b, n), -1, jnp.int32).at[jnp.arange(b)[:, None], perm].set(res.labels)
-    resid = jnp.full((b, n), jnp.nan, res.residual_arcsec.dtype).at[jnp.arange(b)[:, None], perm].set(
-        res.residual_arcsec)
-    ref_in = jnp.take_along_axis(perm, jnp.maximum(res.ref_index, 0)[:, None], axis=1)[:, 0]
-    ref_index = jnp.where(res.ref_index >= 0, ref_in, -1)
-    res = res._replace(labels=labels, residual_arcsec=resid, ref_index=ref_index.astype(jnp.int32))
-    inverse = jnp.argsort(map_order)
-    return jax.tree_util.tree_map(lambda a: a[inverse], res)
+    return unsort_chunks(jax.lax.map(one_chunk, args), perm, map_order)
+
+
+def reference_draws(xy, valid, keys, flux, cfg: MVDTConfig):
+    """The numbers ``[B, N]`` that rank each map's points for :func:`select_references`: uniform draws
+    from ``keys [B]`` (``reference="random"`` with ``lam < N``), the flux ``[B, N]`` (larger = brighter)
+    scaled into [-1, 0] per map (``"brightest"``: invalid points, 2.0 there, stay last), else zeros."""
+    b, n = xy.shape[:2]
+    if cfg.reference == "brightest" and cfg.lam is not None and cfg.lam < n:
+        f = jnp.where(valid, flux.astype(xy.dtype), 0.0)
+        return -f / jnp.maximum(jnp.max(f, axis=1, keepdims=True), jnp.finfo(xy.dtype).tiny)
+    if cfg.lam is None or cfg.reference != "random" or cfg.lam >= n:
+        return jnp.zeros((b, n), xy.dtype)  # unused: no random choice
+    return jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
 
 
 @partial(jax.jit, static_argnames=("cfg", "run", "n_devices"))
 def _identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, run: RunOptions, n_devices: int = 1):
     global _trace_count
     _trace_count += 1
-    if n_devices <= 1:
-        return _map_chunks(db, xy, valid, keys, centres, cfg, run, flux)
-    # the batch axis is split over the devices; the database is replicated
-    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("maps",))
-    spec = PartitionSpec("maps")
+
     def per_device(db, xy, valid, keys, centres, flux):
         return _map_chunks(db, xy, valid, keys, centres, cfg, run, flux)
 
-    fn = jax.shard_map(per_device, mesh=mesh,
-                       in_specs=(PartitionSpec(), spec, spec, spec, spec, spec), out_specs=spec,
-                       check_vma=False)
-    return fn(db, xy, valid, keys, centres, flux)
+    return on_devices(per_device, n_devices, db, xy, valid, keys, centres, flux)
 
 
 def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: str = "faithful", key=None,
@@ -650,68 +634,16 @@ def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: st
                          optical_centre=optical_centre, focal=focal, flux=flux)
                 for p in ("physical", "mirrored")]
         return choose_parity(*both)
-    xy, valid, single = check_points(xy, valid) if check else as_batch(xy, valid, jnp)
-    mirrored = parity == "mirrored"
-    flip = MIRROR_FLIP if mirrored else np.ones(2, np.float32)
-    if mirrored:
-        xy = xy * flip
-    b, n = xy.shape[0], xy.shape[1]
-    if optical_centre is not None:
-        centres = np.asarray(optical_centre, np.float32)
-        if centres.shape not in ((2,), (b, 2)) or not np.all(np.isfinite(centres)):
-            raise ValueError(f"optical_centre must be finite with shape [2] or [{b}, 2], got {centres.shape}")
-        centres = np.broadcast_to(centres, (b, 2)) * flip
-        cfg = replace(cfg, known_centre=True)
-    else:
-        centres = np.zeros((b, 2), np.float32)
-    if focal is None:
-        focals = np.zeros((b, 1), np.float32)
-    else:
-        focals = np.asarray(focal, np.float32).reshape(-1, 1)
-        if focals.shape[0] not in (1, b) or not np.all(np.isfinite(focals) & (focals > 0)):
-            raise ValueError(f"focal must be a positive finite scalar or [{b}] array, got {focal!r}")
-        focals = np.broadcast_to(focals, (b, 1))
-    centres = np.concatenate([centres, focals], axis=1)  # [B, 3]: the camera's known parts
-    if cfg.reference == "brightest" and flux is None:
-        raise ValueError("reference='brightest' needs flux= (the brightness of each point)")
+    prep = prepare_batch(xy, valid, cfg, run, parity=parity, key=key, check=check,
+                         optical_centre=optical_centre, focal=focal, flux=flux)
+    cfg, b, n = prep.cfg, prep.b, prep.n
     if n == 0 or b == 0:  # nothing to identify: run one empty padded map for the output structure
         res = identify(db, np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), bool), config=cfg, check=False,
                        run=replace(run, devices=1), parity=parity, flux=np.zeros((1, 1), np.float32),
                        optical_centre=np.zeros(2, np.float32) if cfg.known_centre else None)
         res = jax.tree_util.tree_map(lambda a: jnp.repeat(a, b, axis=0), res)
         res = res._replace(labels=res.labels[:, :n], residual_arcsec=res.residual_arcsec[:, :n])
-        return jax.tree_util.tree_map(lambda a: a[0], res) if single else res
-    if cfg.reference == "brightest":
-        flux = np.asarray(flux, np.float32)
-        if flux.size != b * n or not np.all(np.isfinite(flux)):
-            raise ValueError(f"flux must be finite with the shape of valid [{b}, {n}], got {flux.shape}")
-        flux = flux.reshape(b, n)
-    else:
-        flux = np.zeros((b, n), np.float32)  # not used: one kernel signature either way
-    if key is None:
-        key = jax.random.PRNGKey(0)
-    elif isinstance(key, int | np.integer):
-        key = jax.random.PRNGKey(int(key))
-    keys = jax.random.split(key, b)
-    n_dev = jax.local_device_count() if run.devices is None else int(run.devices)
-    if not 1 <= n_dev <= jax.local_device_count():
-        raise ValueError(f"devices must be in 1..{jax.local_device_count()}, got {run.devices!r}")
-    n_dev = min(n_dev, b)
-    # pad the batch with empty maps so that it splits evenly over the devices and, per device, into
-    # whole chunks: lax.map compiles a second copy of the kernel for a remainder chunk
-    per_dev = -(-b // n_dev)
-    if per_dev > run.chunk:
-        per_dev = -(-per_dev // run.chunk) * run.chunk
-    pad = per_dev * n_dev - b
-    xy, valid = jnp.asarray(xy), jnp.asarray(valid)
-    if pad:
-        xy, valid, keys = pad_batch(xy, valid, keys, pad)
-        centres = np.concatenate([centres, np.zeros((pad, 3), np.float32)])
-        flux = np.concatenate([flux, np.zeros((pad, n), np.float32)])
-    res = _identify_batch(db, xy, valid, keys, jnp.asarray(centres), jnp.asarray(flux), cfg,
-                          replace(run, devices=None), n_devices=n_dev)
-    if mirrored:  # the kernel solved the flipped frame: its centre back in input coordinates
-        res = mark_mirrored(res)
-    if pad or single:
-        res = trim_batch(res, b, single)
-    return res
+        return jax.tree_util.tree_map(lambda a: a[0], res) if prep.single else res
+    res = _identify_batch(db, prep.xy, prep.valid, prep.keys, prep.cameras, prep.flux, cfg,
+                          replace(run, devices=None), n_devices=prep.n_devices)
+    return prep.finish(res)
