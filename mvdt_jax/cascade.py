@@ -7,12 +7,16 @@ maps are decided by the hypotheses of the few references nearest the frame centr
 :func:`identify_cascade` runs
 
 1. **stage 1** -- improved mode with ``stage1_lam`` references (``reference="centre"``) and
-   ``stage1_verify_top`` verified hypotheses, for the whole batch;
-2. **certification** (:func:`certify`) -- a map is finished when its stage-1 result is identified and
+   ``stage1_verify_top`` verified hypotheses, for the whole batch, in one kernel with step 2
+   (:func:`_stage1_batch`): the maps sorted by size into chunks, each chunk at the smallest of
+   :func:`stage1_sizes` that holds it (hypotheses, camera fits, relabel and certification all at that
+   padding);
+2. **certification** (:func:`_certified_one`; :func:`certify` for a result computed elsewhere) -- a map
+   is finished when its stage-1 result is identified and
    safe: at least ``min_matches`` labelled stars and at least ``min_fraction`` of its valid points,
    fit RMS at most ``max_rms_arcsec``, the fitted focal length within ``max_focal_error`` of ``focal``
-   (when given), and the labels a fixed point of one more relabel round (fit the camera to the final
-   labels, relabel: the labels must not change). The last test is what makes the stage-1 labels equal
+   (when given), and the labels a fixed point of one more relabel round (relabel with the camera fitted
+   to the final labels: the labels must not change). The last test is what makes the stage-1 labels equal
    the full path's: both start the same camera-fit / relabel iteration from a different correct
    hypothesis, and where it has converged the start no longer matters; where it has not (a first fit
    from few labels), the full path's labels are the ones reported;
@@ -37,9 +41,10 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from .attitude import ARCSEC_PER_RAD, Attitude
-from .config import REFERENCE_RULES, make_config
-from .identify import Identification, _fit, identify, relabel_near
-from .parity import MIRROR_FLIP
+from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
+from .config import REFERENCE_RULES, RunOptions, make_config, split_options
+from .identify import Identification, _finish_one, _fit, _hypotheses, identify, reference_draws, relabel_near
+from .parity import MIRROR_FLIP, choose_parity, resolve_parity
 from .points import as_batch, check_points
 
 
@@ -66,8 +71,11 @@ class CascadeConfig:
     stage1_refine_rounds: stage 1's fit + relabel rounds. Full improved mode runs ``refine_rounds`` (2):
     when stage 1 runs one round and its labels pass the fixed-point test, a second round would relabel
     with the same camera to the same labels, so one round gives the two-round result at less cost;
-    stage1_chunk, stage1_buckets: stage 1's :class:`RunOptions` chunk width and size buckets (``None``:
-    the improved-mode defaults, or what ``**overrides`` gave);
+    stage1_chunk: stage 1's chunk width (``None``: improved mode's, or what ``**overrides`` gave);
+    stage1_buckets: the paddings stage 1 runs at (:func:`stage1_sizes`: this many steps up to the batch's
+    padding). Each chunk of similar-sized maps runs the whole stage (hypotheses, fits, relabel,
+    certification) at the smallest that holds it; 4 ran stage 1 at 12 deg 1.8 times as fast as 1, 5 no
+    faster, and each is one more branch to compile (docs/ALGORITHM.md §13);
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it).
     """
 
@@ -83,11 +91,12 @@ class CascadeConfig:
     refit: bool = False
     stage1_refine_rounds: int = 1
     stage1_chunk: int | None = None
-    stage1_buckets: int | None = 1
+    stage1_buckets: int = 4
     min_bucket: int = 64
 
     def validate(self) -> CascadeConfig:
-        for name in ("stage1_lam", "stage1_verify_top", "min_matches", "min_bucket", "stage1_refine_rounds"):
+        for name in ("stage1_lam", "stage1_verify_top", "min_matches", "min_bucket", "stage1_refine_rounds",
+                     "stage1_buckets"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
@@ -110,9 +119,10 @@ class CascadeStats(NamedTuple):
 
     certified ``[B] bool``: stage 1's result was kept (stage 2 did not run on the map);
     n_stage2 ``int``: maps that went to stage 2; stage2_batch ``int``: the padded stage-2 batch (0: none);
-    stage_s ``(stage 1, certification, stage 2)`` wall seconds with ``profile=True`` (each stage waited
-    for before the next starts; stage 2 includes its gather and scatter), else ``None``.
-    """
+    stage_s ``(stage 1 with its certification, the certification mask's transfer to the host, stage 2)``
+    wall seconds with ``profile=True`` (each waited for before the next starts; stage 1 and the
+    certification are one kernel; stage 2 includes its gather and scatter), else ``None``.
+"""
 
     certified: np.ndarray
     n_stage2: int
@@ -139,6 +149,26 @@ def stage2_bucket(m: int, min_bucket: int, b: int) -> int:
 CERTIFY_CHUNK = 64  # maps per vectorised step of the certification (its [N, F] distances stay in cache)
 
 
+def _certified_one(pts, valid, focal0, res: Identification, lab, camera_of, db, cfg, cc: CascadeConfig):
+    """Whether one map's stage-1 result is finished (:class:`CascadeConfig`'s tests), in the frame the
+    kernel solved: ``pts [N, 2]``, ``valid [N]``, ``focal0`` the expected focal length (0 unknown),
+    ``res`` its :class:`Identification` fields, ``lab [N]`` its labels as guide indices (-1 none) and
+    ``camera_of()`` the camera to relabel with (called only when a test needs it)."""
+    n_lab = jnp.sum(lab >= 0)
+    n_valid = jnp.sum(valid)
+    ok = (res.identified & res.attitude_ok & (n_lab >= cc.min_matches)
+          & (n_lab.astype(jnp.float32) >= cc.min_fraction * n_valid.astype(jnp.float32))
+          & (res.rms_arcsec <= cc.max_rms_arcsec)
+          & ((focal0 <= 0) | (jnp.abs(res.focal - focal0) <= cc.max_focal_error * focal0)))
+    if cc.fixed_point or cc.clear_arcsec > 0:
+        again, near = relabel_near(pts, valid, camera_of(), db, cfg)
+    if cc.fixed_point:
+        ok = ok & jnp.all(again == lab)
+    if cc.clear_arcsec > 0:  # no unlabelled point near a catalog star: no larger solution in reach
+        ok = ok & jnp.all((lab >= 0) | ~valid | (near > cc.clear_arcsec))
+    return ok
+
+
 @partial(jax.jit, static_argnames=("cc", "cfg", "n_devices", "chunk"))
 def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: CascadeConfig, cfg,
              n_devices: int = 1, chunk: int = CERTIFY_CHUNK):
@@ -150,20 +180,10 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
         flip = jnp.where(r.mirrored, jnp.asarray(MIRROR_FLIP), 1.0)
         pts = xy * flip
         lab = jnp.where(r.labels >= 0, lut[jnp.maximum(r.labels, 0)], -1)  # catalog ids -> guide indices
-        n_lab = jnp.sum(lab >= 0)
-        n_valid = jnp.sum(valid)
-        ok = (r.identified & r.attitude_ok & (n_lab >= cc.min_matches)
-              & (n_lab.astype(jnp.float32) >= cc.min_fraction * n_valid.astype(jnp.float32))
-              & (r.rms_arcsec <= cc.max_rms_arcsec)
-              & ((focal0 <= 0) | (jnp.abs(r.focal - focal0) <= cc.max_focal_error * focal0)))
-        if cc.fixed_point or cc.clear_arcsec > 0:
-            att = _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
-            again, near = relabel_near(pts, valid, att, db, cfg)
-        if cc.fixed_point:
-            ok = ok & jnp.all(again == lab)
-        if cc.clear_arcsec > 0:  # no unlabelled point near a catalog star: no larger solution in reach
-            ok = ok & jnp.all((lab >= 0) | ~valid | (near > cc.clear_arcsec))
-        return ok
+
+        def camera_of():
+            return _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
+        return _certified_one(pts, valid, focal0, r, lab, camera_of, db, cfg, cc)
 
     def run(db, xy, valid, centres, focal, lut, res):
         return jax.lax.map(one, (xy, valid, centres, focal, res), batch_size=chunk)
@@ -175,6 +195,60 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
     fn = jax.shard_map(run, mesh=mesh, in_specs=(rep, spec, spec, spec, spec, rep, spec), out_specs=spec,
                        check_vma=False)
     return fn(db, xy, valid, centres, focal, lut, res)
+
+
+def _stage1_one(xy, valid, draws, camera, db, cfg, cc: CascadeConfig):
+    """Stage 1 of one map in the kernel's frame: its :class:`Identification` and whether it is certified
+    (the camera of the certification is the fit stage 1 ends with, or a refit with ``cc.refit``)."""
+    res, lab, att = _finish_one(xy, valid, camera, _hypotheses(xy, valid, draws, db, cfg), db, cfg,
+                                with_camera=True)
+
+    def camera_of():
+        return _fit(xy, lab, camera[:2], db, cfg) if cc.refit else att
+    return res, _certified_one(xy, valid, camera[2], res, lab, camera_of, db, cfg, cc)
+
+
+_stage1_traces = 0
+
+
+@partial(jax.jit, static_argnames=("cfg", "cc", "sizes", "chunk", "n_devices"))
+def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, sizes: tuple, chunk: int,
+                  n_devices: int = 1):
+    """Stage 1 and its certification in one kernel: (:class:`Identification` ``[B, ...]``, certified
+    ``[B] bool``). ``B`` is a multiple of ``n_devices * chunk`` (or one chunk per device). Per device the
+    maps are sorted by size and each chunk of ``chunk`` maps runs, at the smallest padding of ``sizes``
+    that holds its valid points, the whole stage: hypotheses, camera fit, relabel and certification
+    (one branch of a ``lax.switch`` per size)."""
+    global _stage1_traces
+    _stage1_traces += 1
+
+    def per_device(db, xy, valid, keys, cameras, flux):
+        b, n = xy.shape[:2]
+        c = min(chunk, b)
+        draws = reference_draws(xy, valid, keys, flux, cfg)
+        one = partial(_stage1_one, db=db, cfg=cfg, cc=cc)
+        ladder = tuple(sorted({min(s_, n) for s_ in sizes} | {n}))
+        if len(ladder) == 1:
+            return jax.lax.map(lambda a: one(*a), (xy, valid, draws, cameras), batch_size=c)
+        args, perm, map_order = sort_into_chunks((xy, valid, draws), cameras, valid, c)
+
+        def branch(s):
+            def run(a):
+                res, ok = jax.vmap(one)(a[0][:, :s], a[1][:, :s], a[2][:, :s], a[3])
+                pad = ((0, 0), (0, n - s))
+                return res._replace(labels=jnp.pad(res.labels, pad, constant_values=-1),
+                                    residual_arcsec=jnp.pad(res.residual_arcsec, pad,
+                                                            constant_values=jnp.nan)), ok
+            return run
+
+        def one_chunk(a):
+            need = jnp.max(jnp.sum(a[1], axis=1))
+            return jax.lax.switch(jnp.searchsorted(jnp.array(ladder), need), [branch(s_) for s_ in ladder], a)
+
+        res, ok = jax.lax.map(one_chunk, args)
+        return unsort_chunks(res, perm, map_order), ok.reshape(b)[jnp.argsort(map_order)]
+
+    return on_devices(per_device, n_devices, db, xy, valid, keys, cameras, flux)
 
 
 def _attitude_of(r: Identification) -> Attitude:
@@ -288,6 +362,7 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
     if mode != "improved":
         raise ValueError(f"identify_cascade supports mode='improved' only, got {mode!r}")
     cc = (cascade or CascadeConfig()).validate()
+    parity = resolve_parity(parity)
     if "lam" in overrides or "config" in overrides:
         raise ValueError("identify_cascade runs lam=None improved mode: pass stage-1 options in cascade=")
     xy, valid, single = check_points(xy, valid) if check else as_batch(xy, valid, np)
@@ -303,20 +378,13 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
                                residual_arcsec=jnp.full((0, n), jnp.nan, jnp.float32))
         stats = CascadeStats(np.zeros(b, bool), 0, 0)
         return _out(res, single, stats, return_stats)
-    full_rounds = overrides.get("refine_rounds", make_config(None, "improved").refine_rounds)
-    stage1 = {**common, "reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
-              "refine_rounds": min(cc.stage1_refine_rounds, full_rounds)}
-    for name in ("chunk", "buckets"):
-        if getattr(cc, "stage1_" + name) is not None:
-            stage1[name] = getattr(cc, "stage1_" + name)
     t0 = time.perf_counter()
-    res1 = identify(db, xy, valid, lam=cc.stage1_lam, **stage1)
+    res1, cert = _stage1(db, xy, valid, cc, overrides, parity=parity, key=key, optical_centre=optical_centre,
+                         focal=focal, flux=flux)
     if profile:
         jax.block_until_ready(res1)
     t1 = time.perf_counter()
-    cfg = make_config(None, "improved", **{k: v for k, v in overrides.items()
-                                          if k not in ("chunk", "buckets", "devices")})
-    cert = certify(db, xy, valid, res1, cc, optical_centre=optical_centre, focal=focal, config=cfg)
+    cert = np.asarray(cert)  # the one wait of stage 1: which maps go on
     t2 = time.perf_counter()
     undecided = np.nonzero(~cert)[0]
     m = undecided.size
@@ -353,6 +421,43 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
         jax.block_until_ready(res)
         stage_s = (t1 - t0, t2 - t1, time.perf_counter() - t2)
     return _out(res, single, CascadeStats(cert, int(m), int(p), stage_s), return_stats)
+
+
+def stage1_sizes(n: int, buckets: int) -> tuple:
+    """The paddings stage 1 runs its chunks at for ``n``-point maps: ``buckets`` sizes ``n * j / buckets``
+    (``j = 1 .. buckets``) rounded up to multiples of 8, the last ``n`` (duplicates dropped), e.g.
+    ``stage1_sizes(56, 4) == (16, 32, 48, 56)``."""
+    return tuple(sorted({min(n, max(8, 8 * -(-(n * j) // (8 * buckets)))) for j in range(1, buckets + 1)}
+                        | {n}))
+
+
+def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, optical_centre, focal, flux):
+    """Stage 1 and its certification for a ``[B, N]`` host batch -> (Identification ``[B, ...]``, certified
+    ``[B]`` device array); ``parity="auto"`` runs both parities and keeps, per map, what
+    :func:`~mvdt_jax.parity.choose_parity` keeps (and its certification)."""
+    cfg_over, run_over = split_options(dict(overrides))
+    full_rounds = cfg_over.get("refine_rounds", make_config(None, "improved").refine_rounds)
+    stage1 = {"reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
+              "refine_rounds": min(cc.stage1_refine_rounds, full_rounds)}
+    cfg = make_config(cc.stage1_lam, "improved", **{**cfg_over, **stage1})
+    run_over.pop("buckets", None)  # stage 1's paddings are stage1_buckets'
+    if cc.stage1_chunk is not None:
+        run_over["chunk"] = cc.stage1_chunk
+    run = RunOptions(**run_over).resolved("improved")
+    n = xy.shape[1]
+    sizes = stage1_sizes(n, cc.stage1_buckets)
+    out = []
+    for p in (("physical", "mirrored") if parity == "auto" else (parity,)):
+        prep = prepare_batch(xy, valid, cfg, run, parity=p, key=key, check=False,
+                             optical_centre=optical_centre, focal=focal, flux=flux)
+        res, ok = _stage1_batch(db, prep.xy, prep.valid, prep.keys, prep.cameras, prep.flux, prep.cfg, cc,
+                                sizes, run.chunk, n_devices=prep.n_devices)
+        out.append((prep.finish(res), ok[: prep.b]))
+    if len(out) == 1:
+        return out[0]
+    (res_p, ok_p), (res_m, ok_m) = out
+    res = choose_parity(res_p, res_m)
+    return res, jnp.where(res.mirrored, ok_m, ok_p)
 
 
 def _out(res, single, stats, return_stats):

@@ -524,7 +524,22 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, 
     use = n_chunks >= BUCKET_MIN_CHUNKS * run.buckets or (b >= BUCKET_MIN_MAPS and n_chunks >= run.buckets)
     sizes = size_buckets(n, run.buckets) if use else (n,)
     if len(sizes) == 1:
-        return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
+        # every point a reference: 2 N hypotheses per map, the intermediates that outgrow the cache
+        sub = hypothesis_sub_chunk(n, chunk) if cfg.lam is None or cfg.lam >= n else chunk
+        if sub >= chunk:
+            return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
+        # a large padding: the hypotheses in sub-chunks (their intermediates in cache), as a large size
+        # bucket runs them; a small batch of big maps (the cascade's stage 2) was 5 times slower without
+        hyp_one = partial(_hypotheses, db=db, cfg=cfg)
+        finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
+
+        def big_chunk(a):  # [chunk, ...] maps
+            hyp = jax.lax.map(lambda t: hyp_one(*t), a[:3], batch_size=sub)
+            return finish(a[0], a[1], a[3], hyp)
+        chunks = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]),
+                                        (xy, valid, draws, centres))
+        res = jax.lax.map(big_chunk, chunks)
+        return jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), res)
     args, perm, map_order = sort_into_chunks((xy, valid, draws), centres, valid, chunk)
     size_arr = jnp.array(sizes)
 

@@ -12,7 +12,14 @@ import pytest
 
 import mvdt_jax as mj
 from mvdt_jax import reasons
-from mvdt_jax.cascade import CascadeConfig, _certify, certify, identify_cascade, stage2_bucket
+from mvdt_jax.cascade import (
+    CascadeConfig,
+    _stage1_batch,
+    certify,
+    identify_cascade,
+    stage1_sizes,
+    stage2_bucket,
+)
 from mvdt_jax.identify import trace_count
 
 B, N = 16, 40
@@ -81,10 +88,10 @@ def test_nothing_certified_is_the_full_path(db12, runs):
 @pytest.mark.slow
 def test_same_shape_second_call_does_not_recompile(db12, runs):
     xy, valid, _, parity = _maps(db12, 32)
-    before, cert_before = trace_count(), _certify._cache_size()
+    before, stage1_before = trace_count(), _stage1_batch._cache_size()
     res, st = identify_cascade(db12, xy, valid, cascade=CC, return_stats=True, **runs["kw"])
     jax.block_until_ready(res)
-    assert trace_count() == before and _certify._cache_size() == cert_before
+    assert trace_count() == before and _stage1_batch._cache_size() == stage1_before
     assert st.stage2_batch == B
 
 
@@ -122,6 +129,33 @@ def test_stage2_bucket():
     assert stage2_bucket(5, 64, 10) == 64
 
 
+def test_stage1_sizes():
+    assert stage1_sizes(56, 4) == (16, 32, 48, 56)
+    assert stage1_sizes(56, 1) == (56,)
+    assert stage1_sizes(40, 4) == (16, 24, 32, 40)
+    assert stage1_sizes(12, 4) == (8, 12)
+    assert stage1_sizes(5, 3) == (5,)
+
+
+@pytest.mark.slow
+def test_stage1_buckets_do_not_change_labels(db12, runs):
+    """One padding for every chunk (stage1_buckets=1) and the default ladder give the same labels."""
+    cc = CascadeConfig(min_bucket=B, stage1_buckets=1)
+    one = identify_cascade(db12, runs["xy"], runs["valid"], cascade=cc, **runs["kw"])
+    np.testing.assert_array_equal(np.asarray(one.labels), runs["res"].labels)
+
+
+@pytest.mark.slow
+def test_auto_parity_matches_the_full_path(db12, runs):
+    """parity="auto": stage 1 runs both parities and keeps the better, as identify does; every map's labels
+    equal the full path's with auto, and these physical frames are not reported mirrored."""
+    kw = dict(runs["kw"], parity="auto")
+    res = identify_cascade(db12, runs["xy"], runs["valid"], cascade=CC, **kw)
+    full = mj.identify(db12, runs["xy"], runs["valid"], lam=None, mode="improved", **kw)
+    np.testing.assert_array_equal(np.asarray(res.labels), np.asarray(full.labels))
+    assert not np.asarray(res.mirrored)[np.asarray(res.identified)].any()
+
+
 def test_config_validation():
     with pytest.raises(ValueError):
         CascadeConfig(stage1_lam=0).validate()
@@ -129,6 +163,8 @@ def test_config_validation():
         CascadeConfig(stage1_reference="random").validate()
     with pytest.raises(ValueError):
         CascadeConfig(min_fraction=1.5).validate()
+    with pytest.raises(ValueError):
+        CascadeConfig(stage1_buckets=0).validate()
 
 
 @pytest.mark.slow
