@@ -51,13 +51,21 @@ class PreparedBatch(NamedTuple):
         return res
 
 
+def uses_keys(cfg: MVDTConfig, n: int) -> bool:
+    """Whether the kernels draw from the maps' PRNG keys: a random choice of ``lam < n`` references (the
+    condition of :func:`mvdt_jax.identify.reference_draws`)."""
+    return cfg.reference == "random" and cfg.lam is not None and cfg.lam < n
+
+
 def prepare_batch(xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = "physical", key=None,
                   check: bool = True, optical_centre=None, focal=None, flux=None) -> PreparedBatch:
     """The host side of :func:`identify` for one parity (``"physical"`` or ``"mirrored"``): the checks,
     the mirror flip, the camera's known parts, the keys and the padding of the batch to a whole number of
     ``run.chunk`` chunks per device (``run`` resolved). An empty input (``B`` or ``N`` 0) comes back
     unpadded, for the caller to answer without a kernel."""
-    xy, valid, single = check_points(xy, valid) if check else as_batch(xy, valid, jnp)
+    # host inputs stay on the host until the end (one transfer each); device inputs stay on the device
+    xy, valid, single = check_points(xy, valid) if check else as_batch(
+        xy, valid, np if isinstance(xy, np.ndarray) else jnp)
     mirrored = parity == "mirrored"
     flip = MIRROR_FLIP if mirrored else np.ones(2, np.float32)
     if mirrored:
@@ -90,11 +98,14 @@ def prepare_batch(xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = 
         flux = flux.reshape(b, n)
     else:
         flux = np.zeros((b, n), np.float32)  # not used: one kernel signature either way
-    if key is None:
-        key = jax.random.PRNGKey(0)
-    elif isinstance(key, int | np.integer):
-        key = jax.random.PRNGKey(int(key))
-    keys = jax.random.split(key, b)
+    if not uses_keys(cfg, n):  # no random choice: keys of the kernel's signature, never read
+        keys = np.zeros((b, 2), np.uint32)
+    else:
+        if key is None:
+            key = jax.random.PRNGKey(0)
+        elif isinstance(key, int | np.integer):
+            key = jax.random.PRNGKey(int(key))
+        keys = jax.random.split(key, b)
     n_dev = jax.local_device_count() if run.devices is None else int(run.devices)
     if not 1 <= n_dev <= jax.local_device_count():
         raise ValueError(f"devices must be in 1..{jax.local_device_count()}, got {run.devices!r}")
@@ -105,7 +116,7 @@ def prepare_batch(xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = 
     if per_dev > run.chunk:
         per_dev = -(-per_dev // run.chunk) * run.chunk
     pad = per_dev * n_dev - b
-    xy, valid = jnp.asarray(xy), jnp.asarray(valid)
+    xy, valid, keys = jnp.asarray(xy), jnp.asarray(valid), jnp.asarray(keys)
     if pad:
         xy, valid, keys = pad_batch(xy, valid, keys, pad)
         centres = np.concatenate([centres, np.zeros((pad, 3), np.float32)])

@@ -45,7 +45,7 @@ from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
 from .config import REFERENCE_RULES, RunOptions, make_config, split_options
 from .identify import Identification, _finish_one, _fit, _hypotheses, identify, reference_draws, relabel_near
 from .parity import MIRROR_FLIP, choose_parity, resolve_parity
-from .points import as_batch, check_points
+from .points import as_batch, check_points, trim_batch
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,10 @@ class CascadeConfig:
     padding). Each chunk of similar-sized maps runs the whole stage (hypotheses, fits, relabel,
     certification) at the smallest that holds it; 4 ran stage 1 at 12 deg 1.8 times as fast as 1, 5 no
     faster, and each is one more branch to compile (docs/ALGORITHM.md §13);
-    min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it).
+    min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it);
+    stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: improved mode's 2, or what
+    ``**overrides`` gave). The undecided maps are smaller than most (13 valid points against 17 at 12 deg,
+    sigma = phi = 2), so they gain from a finer ladder than the whole batch does.
     """
 
     stage1_lam: int = 4
@@ -93,6 +96,7 @@ class CascadeConfig:
     stage1_chunk: int | None = None
     stage1_buckets: int = 4
     min_bucket: int = 64
+    stage2_buckets: int | None = 3
 
     def validate(self) -> CascadeConfig:
         for name in ("stage1_lam", "stage1_verify_top", "min_matches", "min_bucket", "stage1_refine_rounds",
@@ -228,7 +232,8 @@ def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, si
         draws = reference_draws(xy, valid, keys, flux, cfg)
         one = partial(_stage1_one, db=db, cfg=cfg, cc=cc)
         ladder = tuple(sorted({min(s_, n) for s_ in sizes} | {n}))
-        if len(ladder) == 1:
+        if len(ladder) == 1 or b <= c:  # one chunk: sorting it costs more than its padding (one frame:
+            # 0.93 ms with the ladder, 0.55 ms without, docs/ALGORITHM.md §13)
             return jax.lax.map(lambda a: one(*a), (xy, valid, draws, cameras), batch_size=c)
         args, perm, map_order = sort_into_chunks((xy, valid, draws), cameras, valid, c)
 
@@ -414,6 +419,8 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
             got.pop(0)
         if flux is not None:
             sub["flux"] = got.pop(0)
+        if cc.stage2_buckets is not None and "buckets" not in overrides:
+            sub["buckets"] = cc.stage2_buckets
         res2 = identify(db, sub_xy, sub_valid, lam=None, **sub)
         res = _scatter(res1, res2, idx_j)
     stage_s = None
@@ -461,8 +468,8 @@ def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, o
 
 
 def _out(res, single, stats, return_stats):
-    if single:
-        res = jax.tree_util.tree_map(lambda a: a[0], res)
+    if single:  # one compiled program, not an eager slice per field (0.3 ms a frame)
+        res = trim_batch(res, 1, True)
     return (res, stats) if return_stats else res
 
 

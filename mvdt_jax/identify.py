@@ -35,7 +35,7 @@ import numpy as np
 
 from . import reasons
 from .attitude import fit_attitude_one, project_catalog
-from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
+from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks, uses_keys
 from .config import (  # noqa: F401  (re-exported: the public names of the configuration)
     IMPROVED,
     MATCHERS,
@@ -574,7 +574,7 @@ def reference_draws(xy, valid, keys, flux, cfg: MVDTConfig):
     if cfg.reference == "brightest" and cfg.lam is not None and cfg.lam < n:
         f = jnp.where(valid, flux.astype(xy.dtype), 0.0)
         return -f / jnp.maximum(jnp.max(f, axis=1, keepdims=True), jnp.finfo(xy.dtype).tiny)
-    if cfg.lam is None or cfg.reference != "random" or cfg.lam >= n:
+    if not uses_keys(cfg, n):
         return jnp.zeros((b, n), xy.dtype)  # unused: no random choice
     return jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
 
