@@ -129,7 +129,8 @@ def section_cascade(bench: Bench):
             b, n = xy.shape[:2]
             kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX))
             variants = {"λ=N": None, **{_name(v): CascadeConfig(**v) for v in cfg.cascade_variants}}
-            fns = _callers(mj, identify_cascade, db, xy, valid, kw, variants)
+            flux = _flux(bench, valid, truth)
+            fns = _callers(mj, identify_cascade, db, xy, valid, kw, variants, flux)
             first, times, outs = _interleaved(fns, cfg.repeats)
             full = outs["λ=N"]
             flab = np.asarray(full.labels)
@@ -180,8 +181,9 @@ def section_cascade(bench: Bench):
             for name, cc in variants.items():
                 if cc is None:
                     continue
-                prof = [identify_cascade(db, xy, valid, cascade=cc, return_stats=True, profile=True, **kw)[1]
-                        for _ in range(cfg.repeats)]
+                extra = {"flux": flux} if cc.stage1_reference == "brightest" else {}
+                prof = [identify_cascade(db, xy, valid, cascade=cc, return_stats=True, profile=True, **kw,
+                                         **extra)[1] for _ in range(cfg.repeats)]
                 s1, sc, s2 = (statistics.median(p.stage_s[j] for p in prof) for j in range(3))
                 total = s1 + sc + s2
                 profile_rows.append([setting, name, s1 * 1e3, sc * 1e3, s2 * 1e3,
@@ -197,7 +199,8 @@ def section_cascade(bench: Bench):
             "\"stage 1 decides\": maps certified by stage 1; \"stage 2\": undecided maps → the padded "
             "stage-2 batch. Agreement: maps whose labels equal improved λ=N's exactly. tetra3rs: the same "
             "frames through `mj.make_solver(\"tetra3rs\", cat, fov, order=\"brightest\")` (brightness from "
-            "the true magnitudes), one process, its own solve time summed over the frames (best of "
+            "the true magnitudes; the variant `stage1_reference=brightest` gets the same brightness as "
+            "`flux`), one process, its own solve time summed over the frames (best of "
             f"{cfg.repeats} runs); its map success counts a frame right only when every detection is "
             "labelled right, and tetra3rs labels only the stars it matched.\n\n")
     table = _table(["setting", "path", "maps/s", "speed-up", "first call s", "stage 1 decides",
@@ -207,9 +210,10 @@ def section_cascade(bench: Bench):
              _table(["setting", "cascade", "map", "decided by", "valid pts", "n matched (cascade / λ=N)",
                      "RMS arcsec (cascade / λ=N)", "map (cascade / λ=N)", "labels differing"], diff_rows))
     prof = ("Stage profile (`profile=True`: each stage waited for; median of "
-            f"{cfg.repeats} calls; ms per batch of {cfg.cascade_batch}):\n\n"
-            + _table(["setting", "cascade", "stage 1 ms", "certification ms", "stage 2 ms",
-                      "share (1 / cert. / 2)"], profile_rows))
+            f"{cfg.repeats} calls; ms per batch of {cfg.cascade_batch}; stage 1 and its certification are "
+            "one kernel, the middle column is the certification mask's transfer to the host):\n\n"
+            + _table(["setting", "cascade", "stage 1 + certification ms", "mask to host ms", "stage 2 ms",
+                      "share (1 / mask / 2)"], profile_rows))
     lat = ("Single-frame latency after compilation (one frame per call, `devices=1`, median of 30 calls "
            "over the batch's frames in turn; the public call, host checks and transfers included; issue "
            "14's target is 0.2 ms):\n\n" + _table(["setting", "path", "ms per frame"], latency_rows))
@@ -218,13 +222,31 @@ def section_cascade(bench: Bench):
     bench.cascade_md = body
 
 
-def _callers(mj, identify_cascade, db, xy, valid, kw, variants) -> dict:
-    """The calls timed: improved λ=N, then each cascade variant (``return_stats=True``)."""
+def _callers(mj, identify_cascade, db, xy, valid, kw, variants, flux) -> dict:
+    """The calls timed: improved λ=N, then each cascade variant (``return_stats=True``; a brightest-first
+    stage 1 gets ``flux``)."""
     fns = {"λ=N": lambda: mj.identify(db, xy, valid, lam=None, mode="improved", **kw)}
     for name, cc in variants.items():
         if cc is not None:
-            fns[name] = lambda cc=cc: identify_cascade(db, xy, valid, cascade=cc, return_stats=True, **kw)
+            extra = {"flux": flux} if cc.stage1_reference == "brightest" else {}
+            fns[name] = lambda cc=cc, extra=extra: identify_cascade(db, xy, valid, cascade=cc,
+                                                                    return_stats=True, **kw, **extra)
     return fns
+
+
+def _flux(bench: Bench, valid, truth):
+    """``[B, N]`` brightness of every point (``10**(-0.4 V)``) as tetra3rs's brightest-first order gets it
+    (:func:`mvdt_jax.peers.common.brightness_order` with the bench seed): true stars their catalog V, false
+    stars a V drawn between the frame's brightest and faintest true star."""
+    from mvdt_jax.peers.common import brightness_order
+
+    mag = dict(zip(bench.cat.ids.tolist(), bench.cat.magnitudes.tolist(), strict=True))
+    orders, mags = brightness_order(valid, truth, np.vectorize(mag.get, otypes=[float]),
+                                    np.random.default_rng(bench.cfg.seed))
+    flux = np.zeros(valid.shape, np.float32)
+    for b, (idx, m) in enumerate(zip(orders, mags, strict=True)):
+        flux[b, idx] = 10.0 ** (-0.4 * np.asarray(m, np.float64))
+    return flux
 
 
 def _name(v: dict) -> str:

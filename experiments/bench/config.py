@@ -92,7 +92,9 @@ class BenchConfig:
     cascade: bool = True
     cascade_batch: int = 2048
     cascade_noise: tuple = ((0, 0), (2, 2))  # (sigma, phi): false and missing stars per frame
-    cascade_variants: tuple = ({}, {"stage1_lam": 6, "stage1_verify_top": 16})  # CascadeConfig overrides
+    # CascadeConfig overrides; stage1_reference="brightest" gets the brightness tetra3rs gets (issue 14)
+    cascade_variants: tuple = ({}, {"stage1_lam": 6, "stage1_verify_top": 16},
+                               {"stage1_reference": "brightest"})
     # ({} = the defaults: stage1_lam=4, stage1_verify_top=8)
     cascade_list: int = 10  # differing maps listed per setting and variant
     # output
