@@ -6,6 +6,8 @@ so stage 2 always runs at the batch shape of the un-cascaded reference call and 
 shared fixture compiles three kernels (full lam=N, stage 1, certification): 15-30 s on 2 busy cores, so
 the tests that use it are marked slow."""
 
+from dataclasses import replace
+
 import jax
 import numpy as np
 import pytest
@@ -139,10 +141,21 @@ def test_stage1_sizes():
 
 @pytest.mark.slow
 def test_stage1_buckets_do_not_change_labels(db12, runs):
-    """One padding for every chunk (stage1_buckets=1) and the default ladder give the same labels."""
-    cc = CascadeConfig(min_bucket=B, stage1_buckets=1)
-    one = identify_cascade(db12, runs["xy"], runs["valid"], cascade=cc, **runs["kw"])
-    np.testing.assert_array_equal(np.asarray(one.labels), runs["res"].labels)
+    """Chunks of 4 maps, so that stage 1 sorts the maps and runs its chunks at several paddings (16, 24,
+    32, 40): the same certification and labels as one padding for every chunk and as the one-chunk
+    default, and the full path's labels on every certified map."""
+    sizes = np.asarray(runs["valid"]).sum(1)
+    assert len({int(np.searchsorted(stage1_sizes(N, 4), k)) for k in sizes}) >= 2  # several paddings
+    cc4 = CascadeConfig(min_bucket=B, stage1_chunk=4)
+    xy, valid, kw = runs["xy"], runs["valid"], runs["kw"]
+    ladder, st = identify_cascade(db12, xy, valid, cascade=cc4, return_stats=True, **kw)
+    one = identify_cascade(db12, xy, valid, cascade=replace(cc4, stage1_buckets=1), **kw)
+    np.testing.assert_array_equal(st.certified, runs["stats"].certified)
+    np.testing.assert_array_equal(np.asarray(ladder.labels), np.asarray(one.labels))
+    np.testing.assert_array_equal(np.asarray(ladder.labels), runs["res"].labels)
+    np.testing.assert_array_equal(np.asarray(ladder.labels)[st.certified], runs["full"].labels[st.certified])
+    hit = np.asarray(ladder.ref_index) >= 0  # reference indices back in input order
+    assert np.all(runs["valid"][np.flatnonzero(hit), np.asarray(ladder.ref_index)[hit]])
 
 
 @pytest.mark.slow
