@@ -67,7 +67,10 @@ def _wcs(bore, roll, f_px):
 
 @pytest.mark.slow
 def test_paper_and_sensor_unchanged(db12):
-    """The arrays were saved from the code before the camera protocol was added."""
+    """The arrays were saved from the code before the camera protocol was added (on another CPU: XLA's
+    float32 code differs between CPUs by a few ulp, 1.2e-4 px at x = 1009 px on a 2-core AMD EPYC against
+    the Xeon that saved them, so the coordinates are compared to 1e-3 px, far below any noise here; which
+    points are valid and which stars they are must be identical)."""
     ref = np.load(REFERENCE)
     runs = {
         "paper": mj.simulate(db12, jax.random.PRNGKey(11), n_maps=6, protocol="paper", sigma=2, phi=1),
@@ -77,7 +80,7 @@ def test_paper_and_sensor_unchanged(db12):
                                height_px=768, noise_px=0.3, merge_px=20.0),
     }
     for name, m in runs.items():
-        np.testing.assert_array_equal(np.asarray(m.xy), ref[f"{name}_xy"])
+        np.testing.assert_allclose(np.asarray(m.xy), ref[f"{name}_xy"], rtol=0, atol=1e-3)
         np.testing.assert_array_equal(np.asarray(m.valid), ref[f"{name}_valid"])
         np.testing.assert_array_equal(np.asarray(m.truth), ref[f"{name}_truth"])
 
