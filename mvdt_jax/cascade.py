@@ -38,7 +38,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
 
 from .attitude import ARCSEC_PER_RAD, Attitude
 from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
@@ -74,12 +73,12 @@ class CascadeConfig:
     stage1_chunk: stage 1's chunk width (``None``: improved mode's, or what ``**overrides`` gave);
     stage1_buckets: the paddings stage 1 runs at (:func:`stage1_sizes`: this many steps up to the batch's
     padding). Each chunk of similar-sized maps runs the whole stage (hypotheses, fits, relabel,
-    certification) at the smallest that holds it; 4 ran stage 1 at 12 deg 1.8 times as fast as 1, 5 no
-    faster, and each is one more branch to compile (docs/ALGORITHM.md §13);
+    certification) at the smallest that holds it; each is one more branch to compile (the choice of 4:
+    docs/ALGORITHM.md §13);
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it);
     stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: improved mode's 2, or what
-    ``**overrides`` gave). The undecided maps are smaller than most (13 valid points against 17 at 12 deg,
-    sigma = phi = 2), so they gain from a finer ladder than the whole batch does.
+    ``**overrides`` gave). The undecided maps are mostly the small ones, so they gain from a finer ladder
+    than the whole batch does (docs/ALGORITHM.md §13).
     """
 
     stage1_lam: int = 4
@@ -179,26 +178,22 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
     """The certification mask ``[B] bool`` of a stage-1 result (see :func:`certify`); ``B`` a multiple
     of ``n_devices * chunk`` (the batch is split over the devices as :func:`identify` splits it)."""
 
-    def one(a):
-        xy, valid, centre, focal0, r = a
-        flip = jnp.where(r.mirrored, jnp.asarray(MIRROR_FLIP), 1.0)
-        pts = xy * flip
-        lab = jnp.where(r.labels >= 0, lut[jnp.maximum(r.labels, 0)], -1)  # catalog ids -> guide indices
+    def run(tables, xy, valid, centres, focal, res):
+        db, lut = tables  # replicated on every device
 
-        def camera_of():
-            return _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
-        return _certified_one(pts, valid, focal0, r, lab, camera_of, db, cfg, cc)
+        def one(a):
+            xy, valid, centre, focal0, r = a
+            flip = jnp.where(r.mirrored, jnp.asarray(MIRROR_FLIP), 1.0)
+            pts = xy * flip
+            lab = jnp.where(r.labels >= 0, lut[jnp.maximum(r.labels, 0)], -1)  # catalog ids -> guide indices
 
-    def run(db, xy, valid, centres, focal, lut, res):
+            def camera_of():
+                return _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
+            return _certified_one(pts, valid, focal0, r, lab, camera_of, db, cfg, cc)
+
         return jax.lax.map(one, (xy, valid, centres, focal, res), batch_size=chunk)
 
-    if n_devices <= 1:
-        return run(db, xy, valid, centres, focal, lut, res)
-    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("maps",))
-    spec, rep = PartitionSpec("maps"), PartitionSpec()
-    fn = jax.shard_map(run, mesh=mesh, in_specs=(rep, spec, spec, spec, spec, rep, spec), out_specs=spec,
-                       check_vma=False)
-    return fn(db, xy, valid, centres, focal, lut, res)
+    return on_devices(run, n_devices, (db, lut), xy, valid, centres, focal, res)
 
 
 def _stage1_one(xy, valid, draws, camera, db, cfg, cc: CascadeConfig):
@@ -212,28 +207,21 @@ def _stage1_one(xy, valid, draws, camera, db, cfg, cc: CascadeConfig):
     return res, _certified_one(xy, valid, camera[2], res, lab, camera_of, db, cfg, cc)
 
 
-_stage1_traces = 0
-
-
 @partial(jax.jit, static_argnames=("cfg", "cc", "sizes", "chunk", "n_devices"))
 def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, sizes: tuple, chunk: int,
                   n_devices: int = 1):
     """Stage 1 and its certification in one kernel: (:class:`Identification` ``[B, ...]``, certified
-    ``[B] bool``). ``B`` is a multiple of ``n_devices * chunk`` (or one chunk per device). Per device the
+    ``[B] bool``). ``B`` is a multiple of ``n_devices * chunk`` (or one chunk per device); ``sizes``:
+    :func:`stage1_sizes` of the padding ``N`` (ascending, the last ``N``). Per device the
     maps are sorted by size and each chunk of ``chunk`` maps runs, at the smallest padding of ``sizes``
     that holds its valid points, the whole stage: hypotheses, camera fit, relabel and certification
     (one branch of a ``lax.switch`` per size)."""
-    global _stage1_traces
-    _stage1_traces += 1
-
     def per_device(db, xy, valid, keys, cameras, flux):
         b, n = xy.shape[:2]
         c = min(chunk, b)
         draws = reference_draws(xy, valid, keys, flux, cfg)
         one = partial(_stage1_one, db=db, cfg=cfg, cc=cc)
-        ladder = tuple(sorted({min(s_, n) for s_ in sizes} | {n}))
-        if len(ladder) == 1 or b <= c:  # one chunk: sorting it costs more than its padding (one frame:
-            # 0.93 ms with the ladder, 0.55 ms without, docs/ALGORITHM.md §13)
+        if len(sizes) == 1 or b <= c:  # one chunk: sorting it costs more than its padding saves (§13)
             return jax.lax.map(lambda a: one(*a), (xy, valid, draws, cameras), batch_size=c)
         args, perm, map_order = sort_into_chunks((xy, valid, draws), cameras, valid, c)
 
@@ -248,7 +236,7 @@ def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, si
 
         def one_chunk(a):
             need = jnp.max(jnp.sum(a[1], axis=1))
-            return jax.lax.switch(jnp.searchsorted(jnp.array(ladder), need), [branch(s_) for s_ in ladder], a)
+            return jax.lax.switch(jnp.searchsorted(jnp.array(sizes), need), [branch(s_) for s_ in sizes], a)
 
         res, ok = jax.lax.map(one_chunk, args)
         return unsort_chunks(res, perm, map_order), ok.reshape(b)[jnp.argsort(map_order)]
@@ -468,7 +456,7 @@ def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, o
 
 
 def _out(res, single, stats, return_stats):
-    if single:  # one compiled program, not an eager slice per field (0.3 ms a frame)
+    if single:  # one compiled program, not an eager slice per field
         res = trim_batch(res, 1, True)
     return (res, stats) if return_stats else res
 

@@ -518,6 +518,8 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, 
     b, n = xy.shape[:2]
     chunk = min(run.chunk, b)
     one = partial(_identify_one, db=db, cfg=cfg)
+    hyp_one = partial(_hypotheses, db=db, cfg=cfg)
+    finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
     draws = reference_draws(xy, valid, keys, flux, cfg)
     # each bucket's kernel costs a compile; it pays only with several chunks per bucket to run
     n_chunks = b // chunk
@@ -529,10 +531,7 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, 
         if sub >= chunk:
             return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
         # a large padding: the hypotheses in sub-chunks (their intermediates in cache), as a large size
-        # bucket runs them; a small batch of big maps (the cascade's stage 2) was 5 times slower without
-        hyp_one = partial(_hypotheses, db=db, cfg=cfg)
-        finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
-
+        # bucket runs them (a small batch of big maps, e.g. the cascade's stage 2; docs/ALGORITHM.md §11)
         def big_chunk(a):  # [chunk, ...] maps
             hyp = jax.lax.map(lambda t: hyp_one(*t), a[:3], batch_size=sub)
             return finish(a[0], a[1], a[3], hyp)
@@ -542,10 +541,7 @@ def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, 
         return jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), res)
     args, perm, map_order = sort_into_chunks((xy, valid, draws), centres, valid, chunk)
     size_arr = jnp.array(sizes)
-
-    hyp_one = partial(_hypotheses, db=db, cfg=cfg)
     hyp_fn = jax.vmap(hyp_one)
-    finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
 
     def branch(s):  # the hypotheses at padding s; their labels padded back to n
         sub = hypothesis_sub_chunk(s, chunk)
