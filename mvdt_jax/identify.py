@@ -172,10 +172,33 @@ def view_features(xy, nbr, nbr_ok, nbr_d2, ref, ref_ok, n_valid, views: int, tri
     return jnp.stack(feats, axis=1), jnp.stack(oks, axis=1)
 
 
+TOP_K_FROM = 8  # _top_smallest picks fewer than this many entries by successive minima, more by top_k
+
+
 def _top_smallest(d, n: int):
-    """The ``n`` smallest entries of ``d [Q, W]`` per row, ascending (ties: lower column first)."""
-    neg, j = jax.lax.top_k(-d, n)
-    return -neg, j
+    """The ``n`` smallest entries of ``d [Q, W]`` per row, ascending (ties: lower column first), as
+    ``(values [Q, n], columns [Q, n] int32)``.
+
+    Fewer than ``TOP_K_FROM`` are picked as successive row minima (each the first column among equal
+    ones, then excluded), which XLA's CPU code runs several times faster than ``lax.top_k`` over a
+    window of 128-256 columns, and which picks what ``top_k(-d)`` picks for every ``d`` without NaN
+    (tests/test_identify_kernels.py; docs/ALGORITHM.md §13)."""
+    if n >= TOP_K_FROM:
+        neg, j = jax.lax.top_k(-d, n)
+        return -neg, j
+    w = d.shape[-1]
+    col = jnp.arange(w, dtype=jnp.int32)
+    taken = jnp.zeros(d.shape, bool)
+    vals, cols = [], []
+    for _ in range(n):
+        rest = jnp.where(taken, jnp.inf, d)
+        v = jnp.min(rest, axis=-1)
+        j = jnp.min(jnp.where((rest == v[..., None]) & ~taken, col, w), axis=-1)
+        j = jnp.minimum(j, w - 1)  # a row of NaN: some column (its value is NaN either way)
+        vals.append(v)
+        cols.append(j)
+        taken = taken | (col == j[..., None])
+    return jnp.stack(vals, axis=-1), jnp.stack(cols, axis=-1)
 
 
 def match_brute(f, f_ok, db: GuideDatabase, triangles: int, n_cand: int = 1):
@@ -353,7 +376,7 @@ def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
     kbest, s = kbest.reshape(-1), s.reshape(-1)
     hyp_axy = aux_xy.reshape(-1, 2) if skip else jnp.zeros((kbest.shape[0], 2), f.dtype)
     if 0 < cfg.verify_top < kbest.shape[0]:  # verify only the hypotheses with the smallest s
-        _, top = jax.lax.top_k(-jnp.where(hyp_ok, s, jnp.inf), cfg.verify_top)
+        top = _top_smallest(jnp.where(hyp_ok, s, jnp.inf)[None], cfg.verify_top)[1][0]
         hyp_row, hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy = (
             a[top] for a in (hyp_row, hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy))
     hyp_aux = nbr[hyp_row, hyp_view]

@@ -222,3 +222,23 @@ def test_strip_verification_equals_full(db12):
     b = _np(mj.identify(db12, maps.xy, maps.valid, strip=8))
     assert np.all(b.strip_certified) and np.all(a.strip_certified)
     np.testing.assert_array_equal(a.labels, b.labels)
+
+
+@pytest.mark.parametrize("n", [1, 3, 4, 7])
+def test_top_smallest_picks_what_top_k_picks(n):
+    """The successive-minima picks of the window searches equal ``lax.top_k`` of the negated distances,
+    ties (lower column first) and +inf entries (invalid guide stars, too few finite ones) included."""
+    import importlib
+
+    ident = importlib.import_module("mvdt_jax.identify")
+    rng = np.random.default_rng(n)
+    d = rng.integers(0, 6, size=(64, 40)).astype(np.float32) / 4  # many ties
+    d[rng.random(d.shape) < 0.3] = np.inf
+    d[0] = np.inf  # a row with no finite entry
+    d[1, 2:] = np.inf  # fewer finite entries than picks
+    d = jnp.asarray(d)
+    s, j = jax.jit(ident._top_smallest, static_argnums=1)(d, n)
+    neg, j_ref = jax.lax.top_k(-d, n)
+    np.testing.assert_array_equal(np.asarray(j), np.asarray(j_ref))
+    np.testing.assert_array_equal(np.asarray(s), -np.asarray(neg))
+    assert j.dtype == jnp.int32
