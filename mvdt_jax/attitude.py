@@ -51,6 +51,7 @@ from .geometry import tangent_basis
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
 N_ITER = 6  # iterations: a fixed centre converges in 2-3, a fitted one in 4-6 (noise free)
+N_ITER_FAST = 3  # Gauss-Newton iterations of the fast fit (from the similarity's rotation)
 N_WAHBA = 2  # the first iterations re-solve the rotation by Wahba (SVD) before their Gauss-Newton step
 MIN_MATCHES = 3
 MIN_ASPECT = 1e-3  # smaller / larger RMS extent of the matched points; below it: collinear
@@ -178,11 +179,12 @@ def _mat3_apply(v, m):
     return v[:, 0:1] * m[0] + v[:, 1:2] * m[1] + v[:, 2:3] * m[2]
 
 
-def _gn_step(rot, qn, vn, w, cn, fn, free):
+def _gn_step(rot, qn, vn, w, cn, fn, free, unrolled: bool = False):
     """One Gauss-Newton step of the ray cost ``sum w |rot^T v - d(f, c)|^2`` in (omega, f, c), where
     ``rot <- rot exp([omega]x)``. Returns the step ``[6]`` (omega, f, cx, cy); ``free [6]`` masks the
     parameters (a frozen one gets 0). The normal matrix is Jacobi-scaled (unit diagonal) before the
-    solve; a singular system gives a zero step."""
+    solve; a singular system gives a zero step. ``unrolled``: solve it by :func:`_cholesky_solve`
+    (elementwise arithmetic) instead of ``jnp.linalg.solve`` (a LAPACK call)."""
     u = _mat3_apply(vn, rot)  # [N, 3] = rot^T v
     d, nn = _rays(qn, cn, fn)
     e = u - d  # [N, 3]
@@ -206,8 +208,48 @@ def _gn_step(rot, qn, vn, w, cn, fn, free):
     hs = h * scale[:, None] * scale[None, :]
     m = free
     hs = hs * m[:, None] * m[None, :] + jnp.diag(1.0 - m) + GN_DAMPING * jnp.eye(6, dtype=h.dtype)
-    delta = -scale * jnp.linalg.solve(hs, g * scale * m)
+    rhs = g * scale * m
+    delta = -scale * (_cholesky_solve(hs, rhs) if unrolled else jnp.linalg.solve(hs, rhs))
     return jnp.where(jnp.all(jnp.isfinite(delta)), delta, jnp.zeros_like(delta))
+
+
+def _cholesky_solve(a, b):
+    """``a^-1 b`` for a symmetric positive definite ``a [n, n]`` (``b [n]``) by a Cholesky factorisation
+    written out element by element: no LAPACK call, which costs a tiny system more than its arithmetic
+    (a singular ``a`` gives non-finite entries, which :func:`_gn_step` turns into a zero step)."""
+    n = a.shape[0]
+    low = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            acc = a[i, j]
+            for k in range(j):
+                acc = acc - low[i][k] * low[j][k]
+            low[i][j] = jnp.sqrt(acc) if i == j else acc / low[j][j]
+    y = []
+    for i in range(n):
+        acc = b[i]
+        for k in range(i):
+            acc = acc - low[i][k] * y[k]
+        y.append(acc / low[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        acc = y[i]
+        for k in range(i + 1, n):
+            acc = acc - low[k][i] * x[k]
+        x[i] = acc / low[i][i]
+    return jnp.stack(x)
+
+
+def _similarity_rotation(mean_v, e1, e2, angle, t_c):
+    """Camera -> sky rotation ``[3, 3]`` of the similarity ``xy ~ a t + b`` (``a = f e^{i angle}``, ``t``
+    the gnomonic coordinates about ``mean_v`` in the basis ``e1, e2``): the boresight is the direction
+    of tangent point ``t_c [2]`` (the optical centre's, ``(c - b) / a``), the camera X and Y axes those of
+    the image's x and y (``t = e^{-i angle} u`` for camera tangent coordinates ``u``), made orthonormal."""
+    z, _ = _normalise(mean_v + t_c[0] * e1 + t_c[1] * e2)
+    ca, sa = jnp.cos(angle), jnp.sin(angle)
+    x = ca * e1 - sa * e2
+    x, _ = _normalise(x - jnp.dot(x, z) * z)
+    return jnp.stack([x, jnp.cross(z, x), z], axis=1)
 
 
 def _rotvec_to_matrix(omega):
@@ -261,8 +303,9 @@ def _radec_deg(s):
 
 
 def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool = False,
-                     n_iter: int = N_ITER, min_matches: int = MIN_MATCHES,
-                     min_aspect: float = MIN_ASPECT, centre_min_matches: int = 4) -> Attitude:
+                     n_iter: int | None = None, min_matches: int = MIN_MATCHES,
+                     min_aspect: float = MIN_ASPECT, centre_min_matches: int = 4,
+                     fast: bool = False) -> Attitude:
     """Fit the camera of ONE map (pure ``jnp``, fixed shapes: call it inside ``jit``/``vmap``).
 
     Args:
@@ -274,8 +317,16 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
             origin (the image point of the matched stars' mean direction).
         fit_centre: refine the centre too (needs >= 4 well spread matches; weakly determined for small
             fields -- see docs/CLI.md); otherwise it stays at ``centre_xy`` / the similarity origin.
-        n_iter: Wahba + Gauss-Newton iterations (static).
+        n_iter: Wahba + Gauss-Newton iterations (static; ``None``: ``N_ITER``).
         min_matches, min_aspect: ``ok`` thresholds (see the module docstring).
+        fast: no LAPACK call (``n_iter`` defaults to ``N_ITER_FAST``): the rotation starts from the
+            similarity transform (:func:`_similarity_rotation`) instead of Wahba's SVD, and the
+            Gauss-Newton systems are solved by :func:`_cholesky_solve`. With a known centre
+            (``fit_centre=False``) it reaches the default fit's optimum to float32 rounding
+            (tests/test_attitude.py) at about a third of its cost in a batch; a fitted centre is weakly
+            determined and needs the default fit's Wahba steps. Not bit-identical to the default fit,
+            so the identifier uses it only where a fit's camera is an intermediate (the cascade's first
+            fit, :mod:`mvdt_jax.cascade`).
     Returns:
         :class:`Attitude` (float32 fields, ``n_used`` int32, ``ok`` bool).
     """
@@ -303,7 +354,7 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
     zs = jnp.where(front0, z, 1.0)
     t = jnp.stack([vn @ e1, vn @ e2], -1) / zs[:, None]
     w_sim = jnp.where(front0, w, 0.0)
-    f0, _, b0 = _similarity(xy, t, w_sim)
+    f0, angle0, b0 = _similarity(xy, t, w_sim)
     f0 = jnp.where(jnp.isfinite(f0) & (f0 > 0), f0, 1.0)
     c0 = b0 if centre_xy is None else jnp.asarray(centre_xy, dt).reshape(2)
     c0 = jnp.where(jnp.isfinite(c0), c0, 0.0)
@@ -318,19 +369,33 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
         rot, cn, fn = carry
         if wahba:
             rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
-        delta = _gn_step(rot, qn, vn, w, cn, fn, free)
+        delta = _gn_step(rot, qn, vn, w, cn, fn, free, unrolled=fast)
         rot = _orthonormalise(_mat3_apply(rot, _rotvec_to_matrix(delta[:3])))
         fn = jnp.clip(fn + delta[3], 0.5, 2.0)  # the similarity scale is good to a few %
         cn = jnp.clip(cn + delta[4:], -1.0, 1.0)  # at most one focal length (45 deg) from the start
         return rot, cn, fn
 
-    n_wahba = min(N_WAHBA, n_iter)
-    carry = (jnp.eye(3, dtype=dt), jnp.zeros(2, dt), jnp.ones((), dt))
-    # two loops: the SVD (a LAPACK call per map) only in the iterations that use it
-    carry = jax.lax.fori_loop(0, n_wahba, lambda _, c: body(True, c), carry)
-    rot, cn, fn = jax.lax.fori_loop(n_wahba, n_iter, lambda _, c: body(False, c), carry)
-    if n_iter == 0:
-        rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
+    if fast:
+        if n_iter is None:
+            n_iter = N_ITER_FAST
+        f_ok = jnp.isfinite(angle0) & (mean_norm > 0)
+        t_c = (c0 - b0) / f0  # the centre's tangent point: (c - b) / a, a = f0 e^{i angle0}
+        ca, sa = jnp.cos(angle0), jnp.sin(angle0)
+        t_c = jnp.stack([ca * t_c[0] + sa * t_c[1], ca * t_c[1] - sa * t_c[0]])
+        rot = _similarity_rotation(mean_v, e1, e2, jnp.where(f_ok, angle0, 0.0), jnp.where(f_ok, t_c, 0.0))
+        carry = (jnp.where(jnp.all(jnp.isfinite(rot)), rot, jnp.eye(3, dtype=dt)), jnp.zeros(2, dt),
+                 jnp.ones((), dt))
+        rot, cn, fn = jax.lax.fori_loop(0, n_iter, lambda _, c: body(False, c), carry)
+    else:
+        if n_iter is None:
+            n_iter = N_ITER
+        n_wahba = min(N_WAHBA, n_iter)
+        carry = (jnp.eye(3, dtype=dt), jnp.zeros(2, dt), jnp.ones((), dt))
+        # two loops: the SVD (a LAPACK call per map) only in the iterations that use it
+        carry = jax.lax.fori_loop(0, n_wahba, lambda _, c: body(True, c), carry)
+        rot, cn, fn = jax.lax.fori_loop(n_wahba, n_iter, lambda _, c: body(False, c), carry)
+        if n_iter == 0:
+            rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
     d, _ = _rays(qn, cn, fn)
 
     # 3. outputs

@@ -36,7 +36,10 @@ class MVDTConfig:
     against the guide stars' one-missing-neighbour views (``database.SKIP_PATTERNS``), skip_window
     candidates per search, for references whose catalog neighbour lies outside the map or is missing;
     max_focal_error: with ``identify(..., focal=f)``, reject a solution whose fitted focal length is
-    off ``f`` by more than this fraction.
+    off ``f`` by more than this fraction. fast_first_fit: with a known optical centre, the first camera
+    fit (from the winning hypothesis' labels, before the first relabel) by
+    ``fit_attitude_one(..., fast=True)`` -- the same optimum to float32 rounding at a third of the cost,
+    not bit-identical (the cascade's stage 1 uses it; :func:`mvdt_jax.identify` keeps the default fit).
     """
 
     lam: int | None = None
@@ -63,6 +66,7 @@ class MVDTConfig:
     skip_window: int = 256
     max_focal_error: float = 0.05
     known_centre: bool = False  # set by identify() when an optical centre is given (it needs one)
+    fast_first_fit: bool = False
 
     def validate(self):
         if self.lam is not None and (isinstance(self.lam, bool) or not isinstance(self.lam, int | np.integer)

@@ -398,11 +398,13 @@ def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
     }
 
 
-def _fit(xy, labels, centre, db: GuideDatabase, cfg: MVDTConfig):
+def _fit(xy, labels, centre, db: GuideDatabase, cfg: MVDTConfig, fast: bool = False):
+    """The camera fitted to the labelled points (``labels [N]`` guide indices, -1 none); ``fast`` (with a
+    known centre only): :func:`fit_attitude_one`'s LAPACK-free fit."""
     w = labels >= 0
     v = jnp.where(w[:, None], db.unit_vectors[jnp.maximum(labels, 0)], 0.0)
     if cfg.known_centre:
-        return fit_attitude_one(xy, v, w, centre_xy=centre, fit_centre=False)
+        return fit_attitude_one(xy, v, w, centre_xy=centre, fit_centre=False, fast=fast)
     return fit_attitude_one(xy, v, w, fit_centre=cfg.fit_centre, centre_min_matches=FIT_CENTRE_MIN_MATCHES)
 
 
@@ -450,7 +452,7 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
     triple (Identification, accepted guide indices ``[N]`` (-1 none), the fitted :class:`Attitude`)."""
     centre, focal0 = camera[:2], camera[2]
     lab = hyp["labels"]
-    att = _fit(xy, lab, centre, db, cfg)
+    att = _fit(xy, lab, centre, db, cfg, fast=cfg.fast_first_fit and cfg.refine)
     if cfg.refine:  # a loop, not unrolled: the camera fit is compiled once more rather than per round
         def round_(_, carry):
             new_lab = relabel(xy, valid, carry[1], db, cfg)

@@ -388,3 +388,30 @@ def test_one_map_inside_user_jit_vmap_equals_batched(noisy):
     np.testing.assert_allclose(np.asarray(a.fov_deg), np.asarray(b.fov_deg), rtol=1e-6)
     assert b.rotation.shape == (len(xy), 3, 3) and b.residual_arcsec.shape == w.shape
     assert b.quaternion.shape == (len(xy), 4) and b.centre_xy.shape == (len(xy), 2)
+
+
+def _fit_fast(xy, v, w, centre):
+    one = jax.jit(jax.vmap(lambda x, vv, ww: fit_attitude_one(x, vv, ww, centre_xy=centre, fast=True)))
+    return one(jnp.asarray(xy, jnp.float32), jnp.asarray(v, jnp.float32), jnp.asarray(w, jnp.float32))
+
+
+def test_fast_fit_reaches_the_default_fits_optimum(noisy):
+    """The LAPACK-free fit (the cascade's first fit) from the similarity's rotation: with a known centre
+    the optimum of the default fit (Wahba's SVD, then Gauss-Newton), to float32 rounding."""
+    xy, v, w, tr = noisy
+    ref = fit_attitude(xy, v, w, width=W_PX, centre_xy=tr["centre"])
+    fast = _fit_fast(xy, v, w, tr["centre"])
+    np.testing.assert_array_equal(np.asarray(fast.ok), np.asarray(ref.ok))
+    assert np.asarray(ref.ok).all()
+    assert np.max(rotation_angle_arcsec(fast.rotation, ref.rotation)) < 0.05
+    np.testing.assert_allclose(np.asarray(fast.focal), np.asarray(ref.focal), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(fast.rms_arcsec), np.asarray(ref.rms_arcsec), atol=0.01)
+
+
+def test_fast_fit_degenerate_inputs_not_ok_and_finite():
+    cases = _degenerate_cases()
+    xy, v, w = (np.stack([c[i] for c in cases.values()]) for i in range(3))
+    att = _fit_fast(xy, v, w, np.array([17.0, 17.0]))
+    assert not np.asarray(att.ok).any()
+    for field, x in zip(att._fields, att, strict=True):
+        assert np.all(np.isfinite(np.asarray(x))), field
