@@ -24,7 +24,8 @@ class PreparedBatch(NamedTuple):
     number of chunks per device), in the kernel's right-handed frame.
 
     xy ``[P, N, 2]``, valid ``[P, N]``, keys ``[P]`` PRNG keys, cameras ``[P, 3]`` (optical centre x, y,
-    expected focal length or 0; input units), flux ``[P, N]``; cfg: the configuration (``known_centre``
+    expected focal length or 0; input units), flux ``[P, N]`` (host numpy arrays where the input was on the
+    host -- the kernel's call transfers them -- device arrays where it was on a device); cfg: the configuration (``known_centre``
     set when a centre was given); b, n: the input's maps and points; single: the input was one map;
     n_devices: the devices that share the batch axis; mirrored: the points were flipped
     (``parity="mirrored"``)."""
@@ -63,7 +64,7 @@ def prepare_batch(xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = 
     the mirror flip, the camera's known parts, the keys and the padding of the batch to a whole number of
     ``run.chunk`` chunks per device (``run`` resolved). An empty input (``B`` or ``N`` 0) comes back
     unpadded, for the caller to answer without a kernel."""
-    # host inputs stay on the host until the end (one transfer each); device inputs stay on the device
+    # host inputs stay on the host (the kernel's call transfers them); device inputs stay on the device
     xy, valid, single = check_points(xy, valid) if check else as_batch(
         xy, valid, np if isinstance(xy, np.ndarray) else jnp)
     mirrored = parity == "mirrored"
@@ -116,13 +117,19 @@ def prepare_batch(xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = 
     if per_dev > run.chunk:
         per_dev = -(-per_dev // run.chunk) * run.chunk
     pad = per_dev * n_dev - b
-    xy, valid, keys = jnp.asarray(xy), jnp.asarray(valid), jnp.asarray(keys)
+    host = all(isinstance(a, np.ndarray) for a in (xy, valid, keys))
     if pad:
-        xy, valid, keys = pad_batch(xy, valid, keys, pad)
+        if host:  # padded on the host: one transfer below, no device op
+            xy = np.concatenate([xy, np.zeros((pad,) + xy.shape[1:], xy.dtype)])
+            valid = np.concatenate([valid, np.zeros((pad,) + valid.shape[1:], bool)])
+            keys = np.concatenate([keys, np.broadcast_to(keys[:1], (pad,) + keys.shape[1:])])
+        else:
+            xy, valid, keys = pad_batch(jnp.asarray(xy), jnp.asarray(valid), jnp.asarray(keys), pad)
         centres = np.concatenate([centres, np.zeros((pad, 3), np.float32)])
         flux = np.concatenate([flux, np.zeros((pad, n), np.float32)])
-    return PreparedBatch(xy, valid, keys, jnp.asarray(centres), jnp.asarray(flux), cfg, b, n, single, n_dev,
-                         mirrored)
+    # host arrays stay numpy: the jitted kernel's call transfers them (in its C++ dispatch; for a single
+    # frame a jnp.asarray or device_put per array costs more than the data)
+    return PreparedBatch(xy, valid, keys, centres, flux, cfg, b, n, single, n_dev, mirrored)
 
 
 def sort_into_chunks(per_point: tuple, per_map, valid, chunk: int):

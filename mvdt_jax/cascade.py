@@ -452,7 +452,7 @@ def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, o
                              optical_centre=optical_centre, focal=focal, flux=flux)
         res, ok = _stage1_batch(db, prep.xy, prep.valid, prep.keys, prep.cameras, prep.flux, prep.cfg, cc,
                                 sizes, run.chunk, n_devices=prep.n_devices)
-        out.append((prep.finish(res), ok[: prep.b]))
+        out.append((prep.finish(res), ok[: prep.b] if ok.shape[0] != prep.b else ok))  # no eager op if whole
     if len(out) == 1:
         return out[0]
     (res_p, ok_p), (res_m, ok_m) = out
