@@ -30,6 +30,8 @@ Fit (:func:`fit_attitude_one`, fixed shapes, ``w [N]`` weights with 0 = unmatche
    residuals) in the rotation, the focal length and, when ``fit_centre``, the centre, with a
    Jacobi-scaled normal matrix. Wahba alone leaves ~1" of float32 error about the boresight for small
    fields (the SVD's absolute error against the small singular values); the joint step removes it.
+   With ``fast=True`` (no LAPACK call; for a known centre) the rotation instead starts from the
+   similarity's own rotation and every iteration is a Gauss-Newton step solved by an unrolled Cholesky.
    The fixed point is the angular least-squares optimum (tests compare it with SciPy).
 
 ``ok`` is False (and every field finite -- never NaN) with fewer than ``min_matches`` matches, a

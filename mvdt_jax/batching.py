@@ -25,10 +25,10 @@ class PreparedBatch(NamedTuple):
 
     xy ``[P, N, 2]``, valid ``[P, N]``, keys ``[P]`` PRNG keys, cameras ``[P, 3]`` (optical centre x, y,
     expected focal length or 0; input units), flux ``[P, N]`` (host numpy arrays where the input was on the
-    host -- the kernel's call transfers them -- device arrays where it was on a device); cfg: the configuration (``known_centre``
-    set when a centre was given); b, n: the input's maps and points; single: the input was one map;
-    n_devices: the devices that share the batch axis; mirrored: the points were flipped
-    (``parity="mirrored"``)."""
+    host -- the kernel's call transfers them -- device arrays where it was on a device); cfg: the
+    configuration (``known_centre`` set when a centre was given); b, n: the input's maps and points;
+    single: the input was one map; n_devices: the devices that share the batch axis; mirrored: the
+    points were flipped (``parity="mirrored"``)."""
 
     xy: jax.Array
     valid: jax.Array

@@ -182,7 +182,7 @@ def _top_smallest(d, n: int):
     Fewer than ``TOP_K_FROM`` are picked as successive row minima (each the first column among equal
     ones, then excluded), which XLA's CPU code runs several times faster than ``lax.top_k`` over a
     window of 128-256 columns, and which picks what ``top_k(-d)`` picks for every ``d`` without NaN
-    (tests/test_identify_kernels.py; docs/ALGORITHM.md §13)."""
+    (tests/test_identify.py; docs/ALGORITHM.md §13)."""
     if n >= TOP_K_FROM:
         neg, j = jax.lax.top_k(-d, n)
         return -neg, j
