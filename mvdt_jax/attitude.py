@@ -380,11 +380,12 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
     if fast:
         if n_iter is None:
             n_iter = N_ITER_FAST
-        f_ok = jnp.isfinite(angle0) & (mean_norm > 0)
+        sim_ok = jnp.isfinite(angle0) & (mean_norm > 0)
         t_c = (c0 - b0) / f0  # the centre's tangent point: (c - b) / a, a = f0 e^{i angle0}
         ca, sa = jnp.cos(angle0), jnp.sin(angle0)
         t_c = jnp.stack([ca * t_c[0] + sa * t_c[1], ca * t_c[1] - sa * t_c[0]])
-        rot = _similarity_rotation(mean_v, e1, e2, jnp.where(f_ok, angle0, 0.0), jnp.where(f_ok, t_c, 0.0))
+        rot = _similarity_rotation(mean_v, e1, e2, jnp.where(sim_ok, angle0, 0.0),
+                                   jnp.where(sim_ok, t_c, 0.0))
         carry = (jnp.where(jnp.all(jnp.isfinite(rot)), rot, jnp.eye(3, dtype=dt)), jnp.zeros(2, dt),
                  jnp.ones((), dt))
         rot, cn, fn = jax.lax.fori_loop(0, n_iter, lambda _, c: body(False, c), carry)

@@ -115,8 +115,8 @@ def nearest_neighbours(xy, valid, k: int, rows=None):
     Returns:
         ``(index [R, k] int32, ok [R, k] bool, dist2 [R, k])`` sorted by distance; ``ok`` is False
         (index 0, dist2 inf) where fewer than ``k`` other valid points exist. Ties go to the lower index.
-        The ``k`` picks are successive row minima (the first index among equal ones), which XLA runs
-        about 3 times faster than ``lax.top_k`` over the rows and which picks what ``top_k`` picked
+        The ``k`` picks are :func:`smallest_k`'s successive row minima, which XLA runs about 3 times
+        faster than ``lax.top_k`` over the rows and which pick what ``top_k`` picked
         (``tests/test_features.py``).
     """
     n = xy.shape[0]
@@ -126,13 +126,27 @@ def nearest_neighbours(xy, valid, k: int, rows=None):
     d2 = jnp.sum(diff * diff, axis=-1)  # [R, N]
     pair_ok = valid[rows][:, None] & valid[None, :] & (rows[:, None] != col)
     d2 = jnp.where(pair_ok, d2, jnp.inf)
-    picks, dists = [], []
-    for _ in range(k):
-        d_min = jnp.min(d2, axis=1)
-        j = jnp.minimum(jnp.min(jnp.where(d2 == d_min[:, None], col, n), axis=1), n - 1)
-        picks.append(j)
-        dists.append(d_min)
-        d2 = jnp.where(col == j[:, None], jnp.inf, d2)  # taken
-    dist2 = jnp.stack(dists, axis=1)
+    dist2, picks = smallest_k(d2, k)
     ok = jnp.isfinite(dist2)
-    return jnp.where(ok, jnp.stack(picks, axis=1), 0).astype(jnp.int32), ok, dist2
+    return jnp.where(ok, picks, 0).astype(jnp.int32), ok, dist2
+
+
+def smallest_k(d, k: int):
+    """The ``k`` smallest entries of every row of ``d [..., W]``, ascending, as ``(values [..., k],
+    columns [..., k] int32)``: successive row minima, each the first column among equal ones, then
+    excluded. For ``d`` without NaN these are ``lax.top_k(-d, k)``'s picks (ties: lower column first;
+    +inf entries too), which XLA's CPU code runs several times slower for small ``k``
+    (tests/test_identify.py, tests/test_features.py)."""
+    w = d.shape[-1]
+    col = jnp.arange(w, dtype=jnp.int32)
+    taken = jnp.zeros(d.shape, bool)
+    vals, cols = [], []
+    for _ in range(k):
+        rest = jnp.where(taken, jnp.inf, d)
+        v = jnp.min(rest, axis=-1)
+        j = jnp.min(jnp.where((rest == v[..., None]) & ~taken, col, w), axis=-1)
+        j = jnp.minimum(j, w - 1)  # a row of NaN: some column (its value is NaN either way)
+        vals.append(v)
+        cols.append(j)
+        taken = taken | (col == j[..., None])
+    return jnp.stack(vals, axis=-1), jnp.stack(cols, axis=-1)

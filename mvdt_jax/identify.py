@@ -49,7 +49,7 @@ from .config import (  # noqa: F401  (re-exported: the public names of the confi
     split_options,
 )
 from .database import GuideDatabase
-from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle, nearest_neighbours
+from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle, nearest_neighbours, smallest_k
 from .geometry import sky_cell_jnp, standardise_jnp
 from .parity import MIRROR_FLIP, PARITIES, choose_parity, mark_mirrored, resolve_parity  # noqa: F401
 from .points import as_batch, check_points, pad_batch, trim_batch  # noqa: F401
@@ -177,28 +177,14 @@ TOP_K_FROM = 8  # _top_smallest picks fewer than this many entries by successive
 
 def _top_smallest(d, n: int):
     """The ``n`` smallest entries of ``d [Q, W]`` per row, ascending (ties: lower column first), as
-    ``(values [Q, n], columns [Q, n] int32)``.
-
-    Fewer than ``TOP_K_FROM`` are picked as successive row minima (each the first column among equal
-    ones, then excluded), which XLA's CPU code runs several times faster than ``lax.top_k`` over a
-    window of 128-256 columns, and which picks what ``top_k(-d)`` picks for every ``d`` without NaN
-    (tests/test_identify.py; docs/ALGORITHM.md §13)."""
+    ``(values [Q, n], columns [Q, n] int32)``: fewer than ``TOP_K_FROM`` by
+    :func:`~mvdt_jax.features.smallest_k` (successive minima, several times faster than ``lax.top_k``
+    over a window of 128-256 columns on XLA's CPU, the same picks; docs/ALGORITHM.md §13), more by
+    ``lax.top_k``."""
     if n >= TOP_K_FROM:
         neg, j = jax.lax.top_k(-d, n)
         return -neg, j
-    w = d.shape[-1]
-    col = jnp.arange(w, dtype=jnp.int32)
-    taken = jnp.zeros(d.shape, bool)
-    vals, cols = [], []
-    for _ in range(n):
-        rest = jnp.where(taken, jnp.inf, d)
-        v = jnp.min(rest, axis=-1)
-        j = jnp.min(jnp.where((rest == v[..., None]) & ~taken, col, w), axis=-1)
-        j = jnp.minimum(j, w - 1)  # a row of NaN: some column (its value is NaN either way)
-        vals.append(v)
-        cols.append(j)
-        taken = taken | (col == j[..., None])
-    return jnp.stack(vals, axis=-1), jnp.stack(cols, axis=-1)
+    return smallest_k(d, n)
 
 
 def match_brute(f, f_ok, db: GuideDatabase, triangles: int, n_cand: int = 1):
