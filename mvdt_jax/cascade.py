@@ -77,8 +77,11 @@ class CascadeConfig:
     docs/ALGORITHM.md §13);
     fast_first_fit: with a known optical centre, stage 1's first camera fit (from the hypothesis' labels,
     before the relabel) is :func:`~mvdt_jax.attitude.fit_attitude_one`'s LAPACK-free ``fast`` fit. It
-    only chooses the relabel's camera: the reported camera and the certification's are the default fit
-    to the final labels, as the full path's;
+    only chooses the relabel's camera;
+    fast_final_fit: ... and so is the fit to the final labels, the camera stage 1 reports and certifies
+    with. It reaches the default fit's optimum to float32 rounding, so a certified map's labels are the
+    full path's (the fixed-point test relabels with it) and its camera the full path's to rounding
+    (about 1e-6 in rotation and focal length; tests/test_cascade.py), not bit for bit;
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it);
     stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: improved mode's 2, or what
     ``**overrides`` gave). The undecided maps are mostly the small ones, so they gain from a finer ladder
@@ -99,6 +102,7 @@ class CascadeConfig:
     stage1_chunk: int | None = None
     stage1_buckets: int = 4
     fast_first_fit: bool = True
+    fast_final_fit: bool = True
     min_bucket: int = 64
     stage2_buckets: int | None = 3
 
@@ -438,7 +442,8 @@ def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, o
     cfg_over, run_over = split_options(dict(overrides))
     full_rounds = cfg_over.get("refine_rounds", make_config(None, "improved").refine_rounds)
     stage1 = {"reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
-              "refine_rounds": min(cc.stage1_refine_rounds, full_rounds), "fast_first_fit": cc.fast_first_fit}
+              "refine_rounds": min(cc.stage1_refine_rounds, full_rounds), "fast_first_fit": cc.fast_first_fit,
+              "fast_refine_fit": cc.fast_final_fit}
     cfg = make_config(cc.stage1_lam, "improved", **{**cfg_over, **stage1})
     run_over.pop("buckets", None)  # stage 1's paddings are stage1_buckets'
     if cc.stage1_chunk is not None:

@@ -40,6 +40,7 @@ class MVDTConfig:
     fit (from the winning hypothesis' labels, before the first relabel) by
     ``fit_attitude_one(..., fast=True)`` -- the same optimum to float32 rounding at a third of the cost,
     not bit-identical (the cascade's stage 1 uses it; :func:`mvdt_jax.identify` keeps the default fit).
+    fast_refine_fit: ... and the same fast fit for the fits after each relabel (the reported camera).
     """
 
     lam: int | None = None
@@ -67,6 +68,7 @@ class MVDTConfig:
     max_focal_error: float = 0.05
     known_centre: bool = False  # set by identify() when an optical centre is given (it needs one)
     fast_first_fit: bool = False
+    fast_refine_fit: bool = False
 
     def validate(self):
         if self.lam is not None and (isinstance(self.lam, bool) or not isinstance(self.lam, int | np.integer)

@@ -442,7 +442,7 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
     if cfg.refine:  # a loop, not unrolled: the camera fit is compiled once more rather than per round
         def round_(_, carry):
             new_lab = relabel(xy, valid, carry[1], db, cfg)
-            return new_lab, _fit(xy, new_lab, centre, db, cfg)
+            return new_lab, _fit(xy, new_lab, centre, db, cfg, fast=cfg.fast_refine_fit)
 
         lab, att = jax.lax.fori_loop(0, cfg.refine_rounds, round_, (lab, att))
     n_lab = jnp.sum(lab >= 0)

@@ -62,6 +62,15 @@ def test_certified_maps_equal_full_path(runs):
     np.testing.assert_array_equal(res.labels[st.certified], full.labels[st.certified])
     for f in ("n_matched", "identified", "reason", "attitude_ok"):
         np.testing.assert_array_equal(getattr(res, f)[st.certified], getattr(full, f)[st.certified])
+    # stage 1's camera is the LAPACK-free fit to the same labels (fast_final_fit): the full path's
+    # default fit to float32 rounding, not bit for bit (over 1,700 12-degree maps, ad hoc: quaternions
+    # within 2.4e-7 and focal lengths within 3.6e-7 of it)
+    c = st.certified
+    q1, qf = res.quaternion[c], full.quaternion[c]
+    q1 = q1 * np.sign(np.sum(q1 * qf, axis=1, keepdims=True))
+    np.testing.assert_allclose(q1, qf, atol=1e-6)
+    np.testing.assert_allclose(res.focal[c], full.focal[c], rtol=2e-6)
+    np.testing.assert_allclose(res.rms_arcsec[c], full.rms_arcsec[c], rtol=1e-3, atol=1e-3)
 
 
 @pytest.mark.slow
