@@ -82,6 +82,12 @@ class CascadeConfig:
     with. It reaches the default fit's optimum to float32 rounding, so a certified map's labels are the
     full path's (the fixed-point test relabels with it) and its camera the full path's to rounding
     (about 1e-6 in rotation and focal length; tests/test_cascade.py), not bit for bit;
+    fast_stage2: with a known optical centre, stage 2 (full λ=N improved mode) fits its cameras with the
+    same fast fit (``MVDTConfig.fast_first_fit`` and ``fast_refine_fit``). :func:`mvdt_jax.identify`
+    keeps the default fit, so an undecided map's camera is the un-cascaded path's to float32 rounding
+    and its labels are too except where that rounding moves a point across the relabel radius (the
+    bench counts such maps: ``results/tables/cascade.md``); ``False``: stage 2 is ``identify`` bit for
+    bit;
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it);
     stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: improved mode's 2, or what
     ``**overrides`` gave). The undecided maps are mostly the small ones, so they gain from a finer ladder
@@ -103,6 +109,7 @@ class CascadeConfig:
     stage1_buckets: int = 4
     fast_first_fit: bool = True
     fast_final_fit: bool = True
+    fast_stage2: bool = True
     min_bucket: int = 64
     stage2_buckets: int | None = 3
 
@@ -418,6 +425,9 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
             sub["flux"] = got.pop(0)
         if cc.stage2_buckets is not None and "buckets" not in overrides:
             sub["buckets"] = cc.stage2_buckets
+        if cc.fast_stage2 and optical_centre is not None:  # the fast fit needs the known centre
+            sub.setdefault("fast_first_fit", True)
+            sub.setdefault("fast_refine_fit", True)
         res2 = identify(db, sub_xy, sub_valid, lam=None, **sub)
         res = _scatter(res1, res2, idx_j)
     stage_s = None

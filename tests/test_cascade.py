@@ -88,12 +88,24 @@ def test_undecided_maps_run_the_full_path(runs):
 
 @pytest.mark.slow
 def test_nothing_certified_is_the_full_path(db12, runs):
-    none = CascadeConfig(min_bucket=B, min_matches=999)
+    """With every map undecided, stage 2 with the default fit (fast_stage2=False) is identify field by
+    field; with the fast fit (the default) the labels, reasons and flags are, and the cameras to
+    float32 rounding."""
+    none = CascadeConfig(min_bucket=B, min_matches=999, fast_stage2=False)
     res, st = identify_cascade(db12, runs["xy"], runs["valid"], cascade=none, return_stats=True, **runs["kw"])
     assert not st.certified.any() and st.n_stage2 == B
     full = runs["full"]
     for f in full._fields:
         np.testing.assert_array_equal(np.asarray(getattr(res, f)), np.asarray(getattr(full, f)), err_msg=f)
+    fast = jax.device_get(identify_cascade(db12, runs["xy"], runs["valid"],
+                                           cascade=replace(none, fast_stage2=True), **runs["kw"]))
+    for f in ("labels", "n_matched", "identified", "attitude_ok", "reason", "ref_index", "score"):
+        np.testing.assert_array_equal(getattr(fast, f), getattr(full, f), err_msg=f)
+    ok = full.attitude_ok
+    assert ok.sum() >= B // 2
+    qa, qf = fast.quaternion[ok], full.quaternion[ok]
+    np.testing.assert_allclose(qa * np.sign(np.sum(qa * qf, axis=1, keepdims=True)), qf, atol=1e-6)
+    np.testing.assert_allclose(fast.focal[ok], full.focal[ok], rtol=2e-6)
 
 
 @pytest.mark.slow
