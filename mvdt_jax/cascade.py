@@ -43,7 +43,7 @@ from .attitude import ARCSEC_PER_RAD, Attitude
 from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
 from .config import REFERENCE_RULES, RunOptions, make_config, split_options
 from .identify import Identification, _finish_one, _fit, _hypotheses, identify, reference_draws, relabel_near
-from .parity import MIRROR_FLIP, choose_parity, resolve_parity
+from .parity import MIRROR_FLIP, choose_parity, mark_mirrored, resolve_parity
 from .points import as_batch, check_points, trim_batch
 
 
@@ -154,10 +154,12 @@ def stage2_bucket(m: int, min_bucket: int, b: int) -> int:
     smallest of ``min_bucket * (1, 2, 4, 6, 8, 12, 16, 24, ...)`` (powers of two, and from ``6`` on
     1.5 times one: at most a third of the batch is padding, against half for powers of two alone, and
     every size from ``4 * min_bucket`` on stays a multiple of two 64-map chunks) that holds ``m``, but
-    never more than ``b`` rounded up to ``min_bucket``."""
+    never more than ``b`` rounded up to ``min_bucket``, and ``b`` itself for a batch smaller than
+    ``min_bucket`` (a few frames: its stage 1 compiled for ``b`` maps anyway, and 64 maps for one
+    undecided frame cost some 60 times its full path)."""
     if m <= 0:
         return 0
-    cap = -(-b // min_bucket) * min_bucket
+    cap = b if b < min_bucket else -(-b // min_bucket) * min_bucket
     units = -(-int(m) // min_bucket)
     p = 1 << (units - 1).bit_length()  # the power of two >= units
     if p >= 8 and units <= 3 * p // 4:
@@ -223,15 +225,16 @@ def _stage1_one(xy, valid, draws, camera, db, cfg, cc: CascadeConfig):
     return res, _certified_one(xy, valid, camera[2], res, lab, camera_of, db, cfg, cc)
 
 
-@partial(jax.jit, static_argnames=("cfg", "cc", "sizes", "chunk", "n_devices"))
+@partial(jax.jit, static_argnames=("cfg", "cc", "sizes", "chunk", "n_devices", "squeeze"))
 def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, sizes: tuple, chunk: int,
-                  n_devices: int = 1):
+                  n_devices: int = 1, squeeze: bool = False):
     """Stage 1 and its certification in one kernel: (:class:`Identification` ``[B, ...]``, certified
     ``[B] bool``). ``B`` is a multiple of ``n_devices * chunk`` (or one chunk per device); ``sizes``:
     :func:`stage1_sizes` of the padding ``N`` (ascending, the last ``N``). Per device the
     maps are sorted by size and each chunk of ``chunk`` maps runs, at the smallest padding of ``sizes``
     that holds its valid points, the whole stage: hypotheses, camera fit, relabel and certification
-    (one branch of a ``lax.switch`` per size)."""
+    (one branch of a ``lax.switch`` per size). ``squeeze`` (``B == 1``): one map's fields, without the
+    batch axis (a separate trimming call costs a single frame more than a tenth of its time)."""
     def per_device(db, xy, valid, keys, cameras, flux):
         b, n = xy.shape[:2]
         c = min(chunk, b)
@@ -257,7 +260,8 @@ def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, si
         res, ok = jax.lax.map(one_chunk, args)
         return unsort_chunks(res, perm, map_order), ok.reshape(b)[jnp.argsort(map_order)]
 
-    return on_devices(per_device, n_devices, db, xy, valid, keys, cameras, flux)
+    out = on_devices(per_device, n_devices, db, xy, valid, keys, cameras, flux)
+    return jax.tree_util.tree_map(lambda a: a[0], out) if squeeze else out
 
 
 def _attitude_of(r: Identification) -> Attitude:
@@ -388,13 +392,17 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
         stats = CascadeStats(np.zeros(b, bool), 0, 0)
         return _out(res, single, stats, return_stats)
     t0 = time.perf_counter()
+    one_frame = b == 1 and parity != "auto"  # stage 1 returns its fields unbatched; stage 2 is identify's
     res1, cert = _stage1(db, xy, valid, cc, overrides, parity=parity, key=key, optical_centre=optical_centre,
-                         focal=focal, flux=flux)
+                         focal=focal, flux=flux, squeeze=one_frame)
     if profile:
         jax.block_until_ready(res1)
     t1 = time.perf_counter()
-    cert = np.asarray(cert)  # the one wait of stage 1: which maps go on
+    cert = np.asarray(cert).reshape(b)  # the one wait of stage 1: which maps go on
     t2 = time.perf_counter()
+    if one_frame:
+        return _one_frame(db, xy, valid, res1, cert, cc, common, overrides, single, return_stats, profile,
+                          (t0, t1, t2))
     undecided = np.nonzero(~cert)[0]
     m = undecided.size
     p = stage2_bucket(m, cc.min_bucket, b)
@@ -414,7 +422,7 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
             parts.append(jnp.asarray(flux))
         got = list(_gather(idx_j, *parts))
         sub_xy, sub_valid = got.pop(0), got.pop(0)
-        sub = dict(common)
+        sub = _stage2_options(cc, common, overrides)
         if centre_b:  # padding maps get a copy of a real map's centre (they have no valid point)
             sub["optical_centre"] = np.asarray(optical_centre, np.float32)[np.maximum(idx, 0)]
             got.pop(0)
@@ -423,11 +431,6 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
             got.pop(0)
         if flux is not None:
             sub["flux"] = got.pop(0)
-        if cc.stage2_buckets is not None and "buckets" not in overrides:
-            sub["buckets"] = cc.stage2_buckets
-        if cc.fast_stage2 and optical_centre is not None:  # the fast fit needs the known centre
-            sub.setdefault("fast_first_fit", True)
-            sub.setdefault("fast_refine_fit", True)
         res2 = identify(db, sub_xy, sub_valid, lam=None, **sub)
         res = _scatter(res1, res2, idx_j)
     stage_s = None
@@ -435,6 +438,36 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
         jax.block_until_ready(res)
         stage_s = (t1 - t0, t2 - t1, time.perf_counter() - t2)
     return _out(res, single, CascadeStats(cert, int(m), int(p), stage_s), return_stats)
+
+
+def _stage2_options(cc: CascadeConfig, common: dict, overrides: dict) -> dict:
+    """The keywords of stage 2's :func:`identify` call (``common``: the cascade call's own)."""
+    sub = dict(common)
+    if cc.stage2_buckets is not None and "buckets" not in overrides:
+        sub["buckets"] = cc.stage2_buckets
+    if cc.fast_stage2 and common.get("optical_centre") is not None:  # the fast fit needs the known centre
+        sub.setdefault("fast_first_fit", True)
+        sub.setdefault("fast_refine_fit", True)
+    return sub
+
+
+def _one_frame(db, xy, valid, res1, cert, cc, common, overrides, single, return_stats, profile, t):
+    """The cascade of a one-map batch given stage 1's unbatched result: that result when certified,
+    else the full path on the map itself (no gather into a padded batch, no scatter)."""
+    res = res1
+    if not cert[0]:
+        sub = _stage2_options(cc, common, overrides)
+        if sub["flux"] is not None:
+            sub["flux"] = sub["flux"][0]
+        res = identify(db, xy[0], valid[0], lam=None, **sub)
+    if not single:
+        res = jax.tree_util.tree_map(lambda a: a[None], res)
+    stage_s = None
+    if profile:
+        jax.block_until_ready(res)
+        stage_s = (t[1] - t[0], t[2] - t[1], time.perf_counter() - t[2])
+    stats = CascadeStats(cert, int(not cert[0]), int(not cert[0]), stage_s)
+    return (res, stats) if return_stats else res
 
 
 def stage1_sizes(n: int, buckets: int) -> tuple:
@@ -445,10 +478,12 @@ def stage1_sizes(n: int, buckets: int) -> tuple:
                         | {n}))
 
 
-def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, optical_centre, focal, flux):
+def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, optical_centre, focal, flux,
+            squeeze: bool = False):
     """Stage 1 and its certification for a ``[B, N]`` host batch -> (Identification ``[B, ...]``, certified
     ``[B]`` device array); ``parity="auto"`` runs both parities and keeps, per map, what
-    :func:`~mvdt_jax.parity.choose_parity` keeps (and its certification)."""
+    :func:`~mvdt_jax.parity.choose_parity` keeps (and its certification). ``squeeze`` (``B == 1``, one
+    parity): the one map's fields and a scalar flag."""
     cfg_over, run_over = split_options(dict(overrides))
     full_rounds = cfg_over.get("refine_rounds", make_config(None, "improved").refine_rounds)
     stage1 = {"reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
@@ -465,9 +500,14 @@ def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, o
     for p in (("physical", "mirrored") if parity == "auto" else (parity,)):
         prep = prepare_batch(xy, valid, cfg, run, parity=p, key=key, check=False,
                              optical_centre=optical_centre, focal=focal, flux=flux)
+        squeeze_ = squeeze and prep.xy.shape[0] == 1
         res, ok = _stage1_batch(db, prep.xy, prep.valid, prep.keys, prep.cameras, prep.flux, prep.cfg, cc,
-                                sizes, run.chunk, n_devices=prep.n_devices)
-        out.append((prep.finish(res), ok[: prep.b] if ok.shape[0] != prep.b else ok))  # no eager op if whole
+                                sizes, run.chunk, n_devices=prep.n_devices, squeeze=squeeze_)
+        if squeeze_:
+            out.append((mark_mirrored(res) if prep.mirrored else res, ok))
+        else:
+            whole = ok.shape[0] == prep.b  # no eager slice of a whole mask
+            out.append((prep.finish(res), ok if whole else ok[: prep.b]))
     if len(out) == 1:
         return out[0]
     (res_p, ok_p), (res_m, ok_m) = out

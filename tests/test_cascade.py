@@ -149,7 +149,8 @@ def test_stage2_bucket():
     assert stage2_bucket(600, 64, 2048) == 768
     assert stage2_bucket(600, 64, 1000) == 768
     assert stage2_bucket(900, 64, 900) == 960  # capped at the batch rounded up to min_bucket
-    assert stage2_bucket(5, 64, 10) == 64
+    assert stage2_bucket(5, 64, 10) == 10  # a batch below min_bucket: stage 2 at its own size
+    assert stage2_bucket(1, 64, 1) == 1
 
 
 def test_stage1_sizes():
@@ -210,6 +211,25 @@ def test_zero_maps_and_single_map(db12, runs):
     one = identify_cascade(db12, runs["xy"][0], runs["valid"][0], **runs["kw"])
     assert one.labels.shape == (N,)
     np.testing.assert_array_equal(np.asarray(one.labels), runs["full"].labels[0])
+
+
+@pytest.mark.slow
+def test_one_frame_calls(db12, runs):
+    """One frame per call (stage 1 unbatched; an undecided frame runs identify on itself): a certified
+    and an undecided frame as the batch labels them, with their stats; a one-map batch keeps its axis."""
+    st, full = runs["stats"], runs["full"]
+    cert_i, und_i = int(np.flatnonzero(st.certified)[0]), B - 1  # the last map: 3 points, undecided
+    for i, certified in ((cert_i, True), (und_i, False)):
+        one, s1 = identify_cascade(db12, runs["xy"][i], runs["valid"][i], cascade=CC, return_stats=True,
+                                   **runs["kw"])
+        assert s1.certified.tolist() == [certified] and s1.n_stage2 == int(not certified)
+        assert one.labels.shape == (N,) and np.ndim(one.identified) == 0
+        for f in ("labels", "n_matched", "identified", "reason"):
+            np.testing.assert_array_equal(np.asarray(getattr(one, f)), getattr(full, f)[i], err_msg=f)
+    batch1 = identify_cascade(db12, runs["xy"][cert_i:cert_i + 1], runs["valid"][cert_i:cert_i + 1],
+                              cascade=CC, **runs["kw"])
+    assert batch1.labels.shape == (1, N) and np.asarray(batch1.identified).shape == (1,)
+    np.testing.assert_array_equal(np.asarray(batch1.labels[0]), full.labels[cert_i])
 
 
 def _relabel_argmin(xy, valid, att, db, cfg):
