@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -41,7 +41,7 @@ import numpy as np
 
 from .attitude import ARCSEC_PER_RAD, Attitude
 from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
-from .config import REFERENCE_RULES, RunOptions, make_config, split_options
+from .config import REFERENCE_RULES, MVDTConfig, RunOptions, make_config, split_options
 from .identify import Identification, _finish_one, _fit, _hypotheses, identify, reference_draws, relabel_near
 from .parity import MIRROR_FLIP, choose_parity, mark_mirrored, resolve_parity
 from .points import as_batch, check_points, trim_batch
@@ -478,12 +478,9 @@ def stage1_sizes(n: int, buckets: int) -> tuple:
                         | {n}))
 
 
-def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, optical_centre, focal, flux,
-            squeeze: bool = False):
-    """Stage 1 and its certification for a ``[B, N]`` host batch -> (Identification ``[B, ...]``, certified
-    ``[B]`` device array); ``parity="auto"`` runs both parities and keeps, per map, what
-    :func:`~mvdt_jax.parity.choose_parity` keeps (and its certification). ``squeeze`` (``B == 1``, one
-    parity): the one map's fields and a scalar flag."""
+def _stage1_setup(cc: CascadeConfig, overrides: dict) -> tuple[MVDTConfig, RunOptions]:
+    """Stage 1's improved-mode :class:`MVDTConfig` and resolved :class:`RunOptions` for the cascade
+    call's ``overrides``."""
     cfg_over, run_over = split_options(dict(overrides))
     full_rounds = cfg_over.get("refine_rounds", make_config(None, "improved").refine_rounds)
     stage1 = {"reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
@@ -493,7 +490,26 @@ def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, o
     run_over.pop("buckets", None)  # stage 1's paddings are stage1_buckets'
     if cc.stage1_chunk is not None:
         run_over["chunk"] = cc.stage1_chunk
-    run = RunOptions(**run_over).resolved("improved")
+    return cfg, RunOptions(**run_over).resolved("improved")
+
+
+@lru_cache(maxsize=64)
+def _stage1_setup_cached(cc: CascadeConfig, override_items: tuple) -> tuple[MVDTConfig, RunOptions]:
+    """:func:`_stage1_setup` once per configuration: building and validating the two dataclasses took a
+    tenth of a frame's time in one-frame calls."""
+    return _stage1_setup(cc, dict(override_items))
+
+
+def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, optical_centre, focal, flux,
+            squeeze: bool = False):
+    """Stage 1 and its certification for a ``[B, N]`` host batch -> (Identification ``[B, ...]``, certified
+    ``[B]`` device array); ``parity="auto"`` runs both parities and keeps, per map, what
+    :func:`~mvdt_jax.parity.choose_parity` keeps (and its certification). ``squeeze`` (``B == 1``, one
+    parity): the one map's fields and a scalar flag."""
+    try:
+        cfg, run = _stage1_setup_cached(cc, tuple(sorted(overrides.items())))
+    except TypeError:  # an unhashable override value: built anew (make_config says what is wrong with it)
+        cfg, run = _stage1_setup(cc, overrides)
     n = xy.shape[1]
     sizes = stage1_sizes(n, cc.stage1_buckets)
     out = []
