@@ -218,9 +218,11 @@ def test_one_frame_calls(db12, runs):
     """One frame per call (stage 1 unbatched; an undecided frame runs identify on itself): a certified
     and an undecided frame as the batch labels them, with their stats; a one-map batch keeps its axis."""
     st, full = runs["stats"], runs["full"]
-    cert_i, und_i = int(np.flatnonzero(st.certified)[0]), B - 1  # the last map: 3 points, undecided
-    for i, certified in ((cert_i, True), (und_i, False)):
-        one, s1 = identify_cascade(db12, runs["xy"][i], runs["valid"][i], cascade=CC, return_stats=True,
+    cert_i = int(np.flatnonzero(st.certified)[0])
+    none = replace(CC, min_matches=999)  # nothing certified: the frame runs the full path on itself
+    # a certified frame; the same frame undecided (identified by the full path); a 3-point frame
+    for i, cc, certified in ((cert_i, CC, True), (cert_i, none, False), (B - 1, CC, False)):
+        one, s1 = identify_cascade(db12, runs["xy"][i], runs["valid"][i], cascade=cc, return_stats=True,
                                    **runs["kw"])
         assert s1.certified.tolist() == [certified] and s1.n_stage2 == int(not certified)
         assert one.labels.shape == (N,) and np.ndim(one.identified) == 0
