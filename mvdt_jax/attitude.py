@@ -327,8 +327,8 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
             (``fit_centre=False``) it reaches the default fit's optimum to float32 rounding
             (tests/test_attitude.py) at about a third of its cost in a batch; a fitted centre is weakly
             determined and needs the default fit's Wahba steps. Not bit-identical to the default fit,
-            so the identifier uses it only where a fit's camera is an intermediate (the cascade's first
-            fit, :mod:`mvdt_jax.cascade`).
+            so :func:`mvdt_jax.identify` keeps the default; the cascade (:mod:`mvdt_jax.cascade`) uses
+            it for every fit with a known centre.
     Returns:
         :class:`Attitude` (float32 fields, ``n_used`` int32, ``ok`` bool).
     """

@@ -155,8 +155,8 @@ def stage2_bucket(m: int, min_bucket: int, b: int) -> int:
     1.5 times one: at most a third of the batch is padding, against half for powers of two alone, and
     every size from ``4 * min_bucket`` on stays a multiple of two 64-map chunks) that holds ``m``, but
     never more than ``b`` rounded up to ``min_bucket``, and ``b`` itself for a batch smaller than
-    ``min_bucket`` (a few frames: its stage 1 compiled for ``b`` maps anyway, and 64 maps for one
-    undecided frame cost some 60 times its full path)."""
+    ``min_bucket`` (a few frames: its stage 1 compiled for ``b`` maps anyway, and every padding map
+    costs as much as a real one)."""
     if m <= 0:
         return 0
     cap = b if b < min_bucket else -(-b // min_bucket) * min_bucket
@@ -234,7 +234,8 @@ def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, si
     maps are sorted by size and each chunk of ``chunk`` maps runs, at the smallest padding of ``sizes``
     that holds its valid points, the whole stage: hypotheses, camera fit, relabel and certification
     (one branch of a ``lax.switch`` per size). ``squeeze`` (``B == 1``): one map's fields, without the
-    batch axis (a separate trimming call costs a single frame more than a tenth of its time)."""
+    batch axis (for one frame, a separate trimming call is a sizeable part of the latency:
+    docs/ALGORITHM.md §13)."""
     def per_device(db, xy, valid, keys, cameras, flux):
         b, n = xy.shape[:2]
         c = min(chunk, b)
@@ -392,7 +393,7 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
         stats = CascadeStats(np.zeros(b, bool), 0, 0)
         return _out(res, single, stats, return_stats)
     t0 = time.perf_counter()
-    one_frame = b == 1 and parity != "auto"  # stage 1 returns its fields unbatched; stage 2 is identify's
+    one_frame = single and parity != "auto"  # stage 1 returns its fields unbatched; stage 2 is identify's
     res1, cert = _stage1(db, xy, valid, cc, overrides, parity=parity, key=key, optical_centre=optical_centre,
                          focal=focal, flux=flux, squeeze=one_frame)
     if profile:
@@ -401,7 +402,7 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
     cert = np.asarray(cert).reshape(b)  # the one wait of stage 1: which maps go on
     t2 = time.perf_counter()
     if one_frame:
-        return _one_frame(db, xy, valid, res1, cert, cc, common, overrides, single, return_stats, profile,
+        return _one_frame(db, xy, valid, res1, cert, cc, common, overrides, return_stats, profile,
                           (t0, t1, t2))
     undecided = np.nonzero(~cert)[0]
     m = undecided.size
@@ -451,17 +452,15 @@ def _stage2_options(cc: CascadeConfig, common: dict, overrides: dict) -> dict:
     return sub
 
 
-def _one_frame(db, xy, valid, res1, cert, cc, common, overrides, single, return_stats, profile, t):
-    """The cascade of a one-map batch given stage 1's unbatched result: that result when certified,
-    else the full path on the map itself (no gather into a padded batch, no scatter)."""
+def _one_frame(db, xy, valid, res1, cert, cc, common, overrides, return_stats, profile, t):
+    """The cascade of one map (``xy [1, N, 2]``) given stage 1's unbatched result: that result when
+    certified, else the full path on the map itself (no gather into a padded batch, no scatter)."""
     res = res1
     if not cert[0]:
         sub = _stage2_options(cc, common, overrides)
         if sub["flux"] is not None:
             sub["flux"] = sub["flux"][0]
         res = identify(db, xy[0], valid[0], lam=None, **sub)
-    if not single:
-        res = jax.tree_util.tree_map(lambda a: a[None], res)
     stage_s = None
     if profile:
         jax.block_until_ready(res)
@@ -495,8 +494,8 @@ def _stage1_setup(cc: CascadeConfig, overrides: dict) -> tuple[MVDTConfig, RunOp
 
 @lru_cache(maxsize=64)
 def _stage1_setup_cached(cc: CascadeConfig, override_items: tuple) -> tuple[MVDTConfig, RunOptions]:
-    """:func:`_stage1_setup` once per configuration: building and validating the two dataclasses took a
-    tenth of a frame's time in one-frame calls."""
+    """:func:`_stage1_setup` once per configuration: building and validating the two dataclasses on
+    every call is a visible part of one frame's latency (docs/ALGORITHM.md §13)."""
     return _stage1_setup(cc, dict(override_items))
 
 

@@ -39,7 +39,7 @@ class MVDTConfig:
     off ``f`` by more than this fraction. fast_first_fit: with a known optical centre, the first camera
     fit (from the winning hypothesis' labels, before the first relabel) by
     ``fit_attitude_one(..., fast=True)`` -- the same optimum to float32 rounding at a third of the cost,
-    not bit-identical (the cascade's stage 1 uses it; :func:`mvdt_jax.identify` keeps the default fit).
+    not bit-identical (the cascade sets it; :func:`mvdt_jax.identify` keeps the default fit).
     fast_refine_fit: ... and the same fast fit for the fits after each relabel (the reported camera).
     """
 
