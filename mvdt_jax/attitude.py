@@ -181,12 +181,15 @@ def _mat3_apply(v, m):
     return v[:, 0:1] * m[0] + v[:, 1:2] * m[1] + v[:, 2:3] * m[2]
 
 
-def _gn_step(rot, qn, vn, w, cn, fn, free, unrolled: bool = False):
+def _gn_step(rot, qn, vn, w, cn, fn, free, unrolled: bool = False, n_par: int = 6):
     """One Gauss-Newton step of the ray cost ``sum w |rot^T v - d(f, c)|^2`` in (omega, f, c), where
     ``rot <- rot exp([omega]x)``. Returns the step ``[6]`` (omega, f, cx, cy); ``free [6]`` masks the
     parameters (a frozen one gets 0). The normal matrix is Jacobi-scaled (unit diagonal) before the
     solve; a singular system gives a zero step. ``unrolled``: solve it by :func:`_cholesky_solve`
-    (elementwise arithmetic) instead of ``jnp.linalg.solve`` (a LAPACK call)."""
+    (elementwise arithmetic) instead of ``jnp.linalg.solve`` (a LAPACK call). ``n_par`` (static, 4 or
+    6): with 4 the centre's two parameters are left out of the system altogether (they must be frozen:
+    the step is the same as the 6-parameter system's, whose frozen rows and columns are the identity)
+    and their steps are 0; a smaller system is fewer operations to compile and run."""
     u = _mat3_apply(vn, rot)  # [N, 3] = rot^T v
     d, nn = _rays(qn, cn, fn)
     e = u - d  # [N, 3]
@@ -201,18 +204,19 @@ def _gn_step(rot, qn, vn, w, cn, fn, free, unrolled: bool = False):
         -(jnp.eye(3, dtype=qn.dtype)[2] - d * d[:, 2:3]) * inv_n,
         (jnp.eye(3, dtype=qn.dtype)[0] - d * d[:, 0:1]) * inv_n,
         (jnp.eye(3, dtype=qn.dtype)[1] - d * d[:, 1:2]) * inv_n,
-    ]
-    jac = jnp.stack(cols)  # [6, N, 3]
+    ][:n_par]
+    jac = jnp.stack(cols)  # [P, N, 3]
     wj = jac * w[None, :, None]
     h = jnp.sum(wj[:, None] * jac[None], axis=(2, 3))
     g = jnp.sum(wj * e[None], axis=(1, 2))
     scale = jax.lax.rsqrt(jnp.maximum(jnp.diagonal(h), 1e-30))
     hs = h * scale[:, None] * scale[None, :]
-    m = free
-    hs = hs * m[:, None] * m[None, :] + jnp.diag(1.0 - m) + GN_DAMPING * jnp.eye(6, dtype=h.dtype)
+    m = free[:n_par]
+    hs = hs * m[:, None] * m[None, :] + jnp.diag(1.0 - m) + GN_DAMPING * jnp.eye(n_par, dtype=h.dtype)
     rhs = g * scale * m
     delta = -scale * (_cholesky_solve(hs, rhs) if unrolled else jnp.linalg.solve(hs, rhs))
-    return jnp.where(jnp.all(jnp.isfinite(delta)), delta, jnp.zeros_like(delta))
+    delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, jnp.zeros_like(delta))
+    return jnp.concatenate([delta, jnp.zeros(6 - n_par, delta.dtype)]) if n_par < 6 else delta
 
 
 def _cholesky_solve(a, b):
@@ -371,7 +375,9 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
         rot, cn, fn = carry
         if wahba:
             rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
-        delta = _gn_step(rot, qn, vn, w, cn, fn, free, unrolled=fast)
+        # the fast fit leaves a frozen centre out of its system (the default fit keeps the 6 x 6 solve
+        # its results were recorded with)
+        delta = _gn_step(rot, qn, vn, w, cn, fn, free, unrolled=fast, n_par=4 if fast and not fit_centre else 6)
         rot = _orthonormalise(_mat3_apply(rot, _rotvec_to_matrix(delta[:3])))
         fn = jnp.clip(fn + delta[3], 0.5, 2.0)  # the similarity scale is good to a few %
         cn = jnp.clip(cn + delta[4:], -1.0, 1.0)  # at most one focal length (45 deg) from the start

@@ -415,3 +415,22 @@ def test_fast_fit_degenerate_inputs_not_ok_and_finite():
     assert not np.asarray(att.ok).any()
     for field, x in zip(att._fields, att, strict=True):
         assert np.all(np.isfinite(np.asarray(x))), field
+
+
+def test_gauss_newton_step_without_the_frozen_centre_equals_the_full_system():
+    """The fast fit with a known centre solves a 4 x 4 system (rotation, focal): the step of the 6 x 6
+    system whose centre rows and columns are frozen (the identity), for both solvers."""
+    rng = np.random.default_rng(3)
+    n = 12
+    vn = rng.normal(size=(n, 3)) * [0.05, 0.05, 0] + [0, 0, 1]
+    vn = jnp.asarray(vn / np.linalg.norm(vn, axis=1, keepdims=True), jnp.float32)
+    qn = jnp.asarray(vn[:, :2] / vn[:, 2:] + rng.normal(size=(n, 2)) * 1e-3, jnp.float32)
+    w = jnp.asarray(rng.uniform(0.5, 1.0, n), jnp.float32).at[3].set(0.0)
+    rot = jnp.asarray(Rotation.from_rotvec([1e-3, -2e-3, 5e-3]).as_matrix(), jnp.float32)
+    cn, fn = jnp.zeros(2, jnp.float32), jnp.float32(1.01)
+    free = jnp.array([1, 1, 1, 1, 0, 0], jnp.float32)
+    for unrolled in (True, False):
+        full = att_mod._gn_step(rot, qn, vn, w, cn, fn, free, unrolled=unrolled, n_par=6)
+        small = att_mod._gn_step(rot, qn, vn, w, cn, fn, free, unrolled=unrolled, n_par=4)
+        assert small.shape == (6,) and np.all(np.asarray(small[4:]) == 0) and np.abs(full[:4]).max() > 1e-5
+        np.testing.assert_allclose(np.asarray(small), np.asarray(full), rtol=1e-5, atol=1e-9)
