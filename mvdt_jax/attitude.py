@@ -377,7 +377,8 @@ def fit_attitude_one(xy, v, w, *, width=None, centre_xy=None, fit_centre: bool =
             rot = wahba_svd(vn, _rays(qn, cn, fn)[0], w)
         # the fast fit leaves a frozen centre out of its system (the default fit keeps the 6 x 6 solve
         # its results were recorded with)
-        delta = _gn_step(rot, qn, vn, w, cn, fn, free, unrolled=fast, n_par=4 if fast and not fit_centre else 6)
+        n_par = 4 if fast and not fit_centre else 6
+        delta = _gn_step(rot, qn, vn, w, cn, fn, free, unrolled=fast, n_par=n_par)
         rot = _orthonormalise(_mat3_apply(rot, _rotvec_to_matrix(delta[:3])))
         fn = jnp.clip(fn + delta[3], 0.5, 2.0)  # the similarity scale is good to a few %
         cn = jnp.clip(cn + delta[4:], -1.0, 1.0)  # at most one focal length (45 deg) from the start
