@@ -23,7 +23,8 @@ CENTRE_PX = 512.0  # the optical centre of the 1024 px sensor frames (experiment
 
 def _frames(bench: Bench, fov, n, sigma, phi, seed):
     """Sensor frames (``width_px`` px, 0.5 px noise), padding trimmed to the largest frame (multiple of 8,
-    valid points first)."""
+    valid points first) -> ``(xy, valid, truth, parity, focal_px)``; ``focal_px`` the frames' focal
+    length in pixels (the same for every frame: ``(width / 2) / tan(FOV / 2)``)."""
     mj = bench.mj
     m = mj.simulate(bench.db(fov), seed, n_maps=n, protocol="sensor", sigma=sigma, phi=phi,
                     width_px=bench.cfg.width_px, noise_px=bench.cfg.noise_px)
@@ -32,7 +33,8 @@ def _frames(bench: Bench, fov, n, sigma, phi, seed):
     xy = np.take_along_axis(xy, order[..., None], axis=1)
     valid, truth = np.take_along_axis(valid, order, axis=1), np.take_along_axis(truth, order, axis=1)
     nm = min(xy.shape[1], max(8, 8 * -(-int(valid.sum(1).max()) // 8)))
-    return xy[:, :nm], valid[:, :nm], truth[:, :nm], m.parity
+    focal_px = float(np.asarray(m.info["f_px"]).reshape(-1)[0])
+    return xy[:, :nm], valid[:, :nm], truth[:, :nm], m.parity, focal_px
 
 
 def _interleaved(fns: dict, repeats: int) -> tuple[dict, dict, dict]:
@@ -82,7 +84,21 @@ def _tetra3rs_row(bench: Bench, fov, xy, valid, truth, parity, rate0, setting) -
             f"{100 * ev['wrong_id_rate']:.4f} %"]
 
 
-def _latency_rows(bench: Bench, fov, xy, valid, truth, parity, setting, identify_cascade, repeats=30) -> list:
+def _no_focal_row(bench: Bench, db, xy, valid, truth, kw, setting) -> list:
+    """Map success and wrong-ID rate of improved λ=N on the same frames without the focal length (one
+    call, not timed: the same kernel, the focal length is data): what the focal length's plate-scale
+    test rejects."""
+    kw = {k: v for k, v in kw.items() if k != "focal"}
+    r = bench.mj.identify(db, xy, valid, lam=None, mode="improved", **kw)
+    ev = bench.mj.evaluate(np.asarray(r.labels), truth, valid)
+    bench.res.add("cascade", "improved λ=N, no focal", "wrong_id_rate", ev["wrong_id_rate"], "",
+                  protocol="sensor", note=setting)
+    return [setting, "improved λ=N, focal length not given (not timed)", "–", "–", "–", "–", "–", "–",
+            f"{100 * ev['map_success']:.2f} %", f"{100 * ev['wrong_id_rate']:.4f} %"]
+
+
+def _latency_rows(bench: Bench, fov, xy, valid, truth, parity, focal_px, setting, identify_cascade,
+                  repeats=30) -> list:
     """Single-frame latency after compilation: the public ``identify`` (improved λ=N) and the cascade on
     one frame at a time (``devices=1``, the frames of the batch in turn), median of ``repeats`` calls; and
     tetra3rs's own median solve time per frame on the batch (``None`` rows dropped when not installed)."""
@@ -90,7 +106,7 @@ def _latency_rows(bench: Bench, fov, xy, valid, truth, parity, setting, identify
 
     mj = bench.mj
     db = bench.db(fov)
-    kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX), devices=1)
+    kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX), focal=focal_px, devices=1)
     calls = {"improved λ=N, identify": lambda i: mj.identify(db, xy[i], valid[i], mode="improved", **kw),
              "cascade default": lambda i: identify_cascade(db, xy[i], valid[i], **kw)}
     rows = []
@@ -125,9 +141,11 @@ def section_cascade(bench: Bench):
     for fov in cfg.fovs:
         db = bench.db(fov)
         for k, (sigma, phi) in enumerate(cfg.cascade_noise):
-            xy, valid, truth, parity = _frames(bench, fov, cfg.cascade_batch, sigma, phi, cfg.seed + 3000 + k)
+            xy, valid, truth, parity, focal_px = _frames(bench, fov, cfg.cascade_batch, sigma, phi,
+                                                         cfg.seed + 3000 + k)
             b, n = xy.shape[:2]
-            kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX))
+            # the optical centre and the focal length, as tetra3rs gets the FOV (fov_estimate_deg)
+            kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX), focal=focal_px)
             variants = {"λ=N": None, **{_name(v): CascadeConfig(**v) for v in cfg.cascade_variants}}
             flux = _flux(bench, valid, truth)
             fns = _callers(mj, identify_cascade, db, xy, valid, kw, variants, flux)
@@ -171,12 +189,14 @@ def section_cascade(bench: Bench):
                                       f"{int(r.n_matched[i])} / {int(full.n_matched[i])}",
                                       f"{_fmt(float(r.rms_arcsec[i]))} / {_fmt(float(full.rms_arcsec[i]))}",
                                       verdict, int((lab[i] != flab[i]).sum())])
+            rows.append(_no_focal_row(bench, db, xy, valid, truth, kw, setting))
             peer = _tetra3rs_row(bench, fov, xy, valid, truth, parity, b / statistics.median(times["λ=N"]),
                                  setting)
             if peer is not None:
                 rows.append(peer)
             if (sigma, phi) == (0, 0):
-                latency_rows += _latency_rows(bench, fov, xy, valid, truth, parity, setting, identify_cascade)
+                latency_rows += _latency_rows(bench, fov, xy, valid, truth, parity, focal_px, setting,
+                                              identify_cascade)
             # the stage profile of each cascade: one more call per variant that waits for every stage
             for name, cc in variants.items():
                 if cc is None:
@@ -192,7 +212,9 @@ def section_cascade(bench: Bench):
     head = (f"Frames: `mj.simulate(db, key, {cfg.cascade_batch}, protocol=\"sensor\", sigma=σ, phi=φ, "
             f"width_px={cfg.width_px}, noise_px={cfg.noise_px})`, padding trimmed to the largest frame; "
             "both paths called as `identify(db, xy, valid, mode=\"improved\", parity=maps.parity, "
-            "optical_centre=(512, 512))` on host arrays, the cascade as `identify_cascade(db, xy, valid, "
+            "optical_centre=(512, 512), focal=f_px)` on host arrays (f_px = 512 / tan(FOV/2), the "
+            "frames' focal length, as tetra3rs is given the FOV; the row \"focal length not given\" is "
+            "improved λ=N without it), the cascade as `identify_cascade(db, xy, valid, "
             "cascade=CascadeConfig(...), ...)`. Each row's time is the median of "
             f"{cfg.repeats} calls after the first (compile) call, the variants called in turn in every "
             "round (same load); speed-up against improved λ=N of the same frames in this run. "
