@@ -207,7 +207,14 @@ def _gn_step(rot, qn, vn, w, cn, fn, free, unrolled: bool = False, n_par: int = 
     ][:n_par]
     jac = jnp.stack(cols)  # [P, N, 3]
     wj = jac * w[None, :, None]
-    h = jnp.sum(wj[:, None] * jac[None], axis=(2, 3))
+    if unrolled:  # the lower triangle only (what _cholesky_solve reads), mirrored
+        lo_i, lo_j = np.tril_indices(n_par)
+        lower = jnp.sum(wj[lo_i] * jac[lo_j], axis=(1, 2))
+        pos = np.zeros((n_par, n_par), np.int32)
+        pos[lo_i, lo_j] = pos[lo_j, lo_i] = np.arange(lo_i.size)
+        h = lower[pos]
+    else:
+        h = jnp.sum(wj[:, None] * jac[None], axis=(2, 3))
     g = jnp.sum(wj * e[None], axis=(1, 2))
     scale = jax.lax.rsqrt(jnp.maximum(jnp.diagonal(h), 1e-30))
     hs = h * scale[:, None] * scale[None, :]
@@ -506,7 +513,11 @@ def project_catalog(attitude: Attitude, unit_vectors):
 
     Returns ``(xy [..., K, 2], in_front [..., K])``: input units of the fit (right-handed; flip y back
     for an image), ``in_front`` False for stars at or behind the image plane (their ``xy`` is 0)."""
-    u = jnp.einsum("...ji,...kj->...ki", attitude.rotation, jnp.asarray(unit_vectors, jnp.float32))
+    rot, v = attitude.rotation, jnp.asarray(unit_vectors, jnp.float32)
+    # u = v rot (camera frame), written out: a [K, 3] x [3, 3] product lowers to a batched dot under
+    # vmap, which costs more than its arithmetic (as in _mat3_apply)
+    u = (v[..., :, 0:1] * rot[..., None, 0, :] + v[..., :, 1:2] * rot[..., None, 1, :]
+         + v[..., :, 2:3] * rot[..., None, 2, :])
     in_front = u[..., 2] > 1e-6
     uz = jnp.where(in_front, u[..., 2], 1.0)
     xy = attitude.centre_xy[..., None, :] + attitude.focal[..., None, None] * u[..., :2] / uz[..., None]

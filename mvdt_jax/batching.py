@@ -132,6 +132,19 @@ def prepare_batch(xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = 
     return PreparedBatch(xy, valid, keys, centres, flux, cfg, b, n, single, n_dev, mirrored)
 
 
+def valid_first_order(valid):
+    """``[B, N] int32``: per row the point indices with the valid points first, each group in index
+    order (``argsort(~valid, stable=True)``). Each point's place is counted by a cumulative sum and the
+    permutation written by one scatter: XLA's CPU sort with its comparator took 5 times as long for
+    ``[1024, 64]`` (docs/ALGORITHM.md 13)."""
+    b, n = valid.shape
+    v = valid.astype(jnp.int32)
+    before = jnp.cumsum(v, axis=1) - v  # valid points before this one
+    dest = jnp.where(valid, before, jnp.sum(v, axis=1, keepdims=True) + jnp.arange(n) - before)
+    idx = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (b, n))
+    return jnp.zeros((b, n), jnp.int32).at[jnp.arange(b)[:, None], dest].set(idx, unique_indices=True)
+
+
 def sort_into_chunks(per_point: tuple, per_map, valid, chunk: int):
     """The batch arranged for size buckets: maps sorted by their number of valid points, each map's valid
     points moved to the front (order kept), cut into chunks of ``chunk`` maps.
@@ -140,7 +153,7 @@ def sort_into_chunks(per_point: tuple, per_map, valid, chunk: int):
     Returns (the chunked tuple ``per_point + (per_map,)``, each leaf ``[B // chunk, chunk, ...]``; the
     point permutation ``perm [B, N]`` in sorted map order; ``map_order [B]``) for :func:`unsort_chunks`."""
     b = valid.shape[0]
-    point_order = jnp.argsort(~valid, axis=1, stable=True)  # [B, N]: valid points first, order kept
+    point_order = valid_first_order(valid)  # [B, N]: valid points first, order kept
     map_order = jnp.argsort(jnp.sum(valid, axis=1), stable=True)  # [B]
     perm = point_order[map_order]
     take = jax.vmap(lambda a, i: a[i])

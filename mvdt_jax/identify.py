@@ -149,7 +149,10 @@ def select_references(xy, valid, key, n_refs: int, rule: str, draws=None):
         w = valid.astype(xy.dtype)
         centroid = (w[:, None] * xy).sum(0) / jnp.maximum(w.sum(), 1.0)
         score = jnp.where(valid, jnp.sum((xy - centroid) ** 2, axis=-1), jnp.inf)
-    ref = jnp.argsort(score)[:n_refs]
+    # a few references: successive minima (a stable argsort's picks, ties by index) instead of sorting
+    # every point: XLA's CPU sort is slow for short rows (docs/ALGORITHM.md 13)
+    ref = (smallest_k(jnp.where(jnp.isnan(score), jnp.inf, score), n_refs)[1] if n_refs < TOP_K_FROM
+           else jnp.argsort(score)[:n_refs])
     return ref, valid[ref]
 
 

@@ -159,3 +159,16 @@ def test_bucketed_second_batch_does_not_retrace(db12, ragged):
     assert idm.trace_count() == before
     one = _np(mj.identify(db12, xy[::-1], valid[::-1], chunk=4, buckets=1))
     np.testing.assert_array_equal(res.labels, one.labels)
+
+
+def test_valid_first_order_is_the_stable_partition():
+    """The counting permutation sort_into_chunks uses equals a stable argsort of ~valid (valid points
+    first, each group in index order): rows of none, all and some valid points, and one point."""
+    from mvdt_jax.batching import valid_first_order
+
+    rng = np.random.default_rng(5)
+    for b, n in ((7, 1), (9, 13), (64, 40)):
+        valid = rng.random((b, n)) < rng.random((b, 1))
+        valid[0], valid[-1] = False, True
+        got = np.asarray(valid_first_order(jax.numpy.asarray(valid)))
+        np.testing.assert_array_equal(got, np.argsort(~valid, axis=1, kind="stable"))

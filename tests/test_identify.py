@@ -242,3 +242,26 @@ def test_top_smallest_picks_what_top_k_picks(n):
     np.testing.assert_array_equal(np.asarray(j), np.asarray(j_ref))
     np.testing.assert_array_equal(np.asarray(s), -np.asarray(neg))
     assert j.dtype == jnp.int32
+
+
+@pytest.mark.parametrize("rule", ["centre", "random"])
+def test_few_references_are_the_stable_argsort_picks(rule):
+    """select_references picks fewer than TOP_K_FROM references by successive minima: the first n of
+    a stable argsort of the score (ties by index; invalid points last), for either rule."""
+    from mvdt_jax.identify import select_references
+
+    rng = np.random.default_rng(11)
+    xy = rng.integers(-3, 4, size=(16, 2)).astype(np.float32)  # integer grid: tied distances
+    valid = rng.random(16) < 0.7
+    draws = np.round(rng.random(16), 1).astype(np.float32)  # tied draws
+    for n_refs in (1, 4, 7):
+        ref, ok = select_references(jnp.asarray(xy), jnp.asarray(valid), None, n_refs, rule,
+                                    draws=jnp.asarray(draws))
+        if rule == "centre":
+            c = xy[valid].mean(0)
+            score = np.where(valid, ((xy - c) ** 2).sum(1), np.inf)
+        else:
+            score = np.where(valid, draws, 2.0)
+        want = np.argsort(score.astype(np.float32), kind="stable")[:n_refs]
+        np.testing.assert_array_equal(np.asarray(ref), want)
+        np.testing.assert_array_equal(np.asarray(ok), valid[want])
