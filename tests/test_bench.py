@@ -97,3 +97,19 @@ def test_helpers():
         bench.BenchConfig.preset("nope")
     cfg = bench.config_from_args(bench.parse_args(["--quick", "--skip", "peer", "--fovs", "16"]))
     assert cfg.name == "quick" and not cfg.peer and cfg.fovs == (16.0,)
+
+
+@pytest.mark.slow
+def test_cascade_buckets_table(tmp_path):
+    """experiments/cascade_buckets.py writes one row per ladder; every ladder gives the default's labels
+    and the stage-1 kernel's compile time was recorded (JAX's compile events reached the listener)."""
+    from experiments import cascade_buckets
+
+    out = tmp_path / "cb.md"
+    cascade_buckets.main(["--fovs", "12", "--noise", "0,0", "--ladders", "1", "4", "--batch", "64",
+                          "--repeats", "1", "--out", str(out)])
+    (table,) = _md_tables(out.read_text())
+    head, rows = table[0], table[1:]
+    assert [r[head.index("stage1_buckets")] for r in rows] == ["1", "4"]
+    assert all(r[head.index("labels = default")] == "100.00 %" for r in rows)
+    assert all(float(r[head.index("stage-1 compile s")]) > 0 for r in rows)

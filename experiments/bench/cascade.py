@@ -22,12 +22,17 @@ CENTRE_PX = 512.0  # the optical centre of the 1024 px sensor frames (experiment
 
 
 def _frames(bench: Bench, fov, n, sigma, phi, seed):
-    """Sensor frames (``width_px`` px, 0.5 px noise), padding trimmed to the largest frame (multiple of 8,
-    valid points first) -> ``(xy, valid, truth, parity, focal_px)``; ``focal_px`` the frames' focal
-    length in pixels (the same for every frame: ``(width / 2) / tan(FOV / 2)``)."""
-    mj = bench.mj
-    m = mj.simulate(bench.db(fov), seed, n_maps=n, protocol="sensor", sigma=sigma, phi=phi,
-                    width_px=bench.cfg.width_px, noise_px=bench.cfg.noise_px)
+    """:func:`sensor_frames` of the bench's database, frame size and noise."""
+    return sensor_frames(bench.mj, bench.db(fov), n, sigma, phi, seed, bench.cfg.width_px, bench.cfg.noise_px)
+
+
+def sensor_frames(mj, db, n, sigma, phi, seed, width_px: int = 1024, noise_px: float = 0.5):
+    """``n`` sensor frames of ``db`` (``width_px`` px, ``noise_px`` px noise), padding trimmed to the
+    largest frame (multiple of 8, valid points first) -> ``(xy, valid, truth, parity, focal_px)``;
+    ``focal_px`` the frames' focal length in pixels (the same for every frame: ``(width / 2) /
+    tan(FOV / 2)``)."""
+    m = mj.simulate(db, seed, n_maps=n, protocol="sensor", sigma=sigma, phi=phi, width_px=width_px,
+                    noise_px=noise_px)
     xy, valid, truth = np.asarray(m.xy), np.asarray(m.valid), np.asarray(m.truth)
     order = np.argsort(~valid, axis=1, kind="stable")
     xy = np.take_along_axis(xy, order[..., None], axis=1)
