@@ -10,7 +10,8 @@ this runs :func:`mvdt_jax.cascade.identify_cascade` on the same sensor frames (t
 given) with each ``stage1_buckets`` in turn and reports
 
 - the stage-1 kernel's compile time (JAX's own trace, lowering and XLA compile events for
-  ``_stage1_batch``; stage 2's kernels are shared between the rows and compiled once, in the first);
+  ``_stage1_batch``) and the whole first call's, from cleared caches (``jax.clear_caches()``: stage 2's
+  kernels compile in every row too);
 - its steady time per batch: the whole cascade and stage 1 alone (``profile=True``), median of
   ``--repeats`` calls after the first, the rows called in turn in every round (same load);
 - whether the labels equal the default ladder's (they must: the padding changes no label).
@@ -63,7 +64,7 @@ def main(argv=None) -> Path:
     compile_s = collections.Counter()
 
     def listen(event, duration, fun_name=None, **_):
-        if event in COMPILE_EVENTS and fun_name == "_stage1_batch":
+        if event in COMPILE_EVENTS and fun_name in ("_stage1_batch", "jit(_stage1_batch)"):
             compile_s[event] += duration
 
     monitoring.register_event_duration_secs_listener(listen)
@@ -79,7 +80,8 @@ def main(argv=None) -> Path:
             kw = dict(parity=parity, optical_centre=(CENTRE_PX, CENTRE_PX), focal=focal_px, return_stats=True)
             ladders = {j: CascadeConfig(stage1_buckets=j) for j in args.ladders}
             first, out = {}, {}
-            for j, cc in ladders.items():  # first calls: compile, stage 1's events counted per ladder
+            for j, cc in ladders.items():  # first calls from cold caches: each row compiles everything
+                jax.clear_caches()
                 compile_s.clear()
                 t = time.perf_counter()
                 out[j] = jax.block_until_ready(identify_cascade(db, xy, valid, cascade=cc, **kw))
@@ -112,9 +114,9 @@ def main(argv=None) -> Path:
             f"({args.batch} per setting, 1024 px, 0.5 px noise, optical centre and focal length given), "
             "`identify_cascade(..., cascade=CascadeConfig(stage1_buckets=j))`. Compile: JAX's trace, "
             "lowering and XLA compile events of the stage-1 kernel (`_stage1_batch`); first call: the "
-            "whole first call, which also compiles stage 2 in the setting's first row. Times: median of "
-            f"{args.repeats} calls after the first, the ladders called in turn in every round; stage 1 "
-            "from `profile=True`. Labels: maps whose labels equal the default ladder's "
+            "whole first call, with JAX's caches cleared before it (stage 2's kernels included). Times: "
+            f"median of {args.repeats} calls after the first, the ladders called in turn in every round; "
+            "stage 1 from `profile=True`. Labels: maps whose labels equal the default ladder's "
             f"({CascadeConfig().stage1_buckets}).\n\n"
             + _table(["setting", "stage1_buckets", "paddings", "stage-1 compile s", "first call s",
                       "stage 1 ms", "cascade ms", "maps/s", "stage 1 decides", "labels = default"], rows))

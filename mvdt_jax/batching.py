@@ -136,7 +136,7 @@ def valid_first_order(valid):
     """``[B, N] int32``: per row the point indices with the valid points first, each group in index
     order (``argsort(~valid, stable=True)``). Each point's place is counted by a cumulative sum and the
     permutation written by one scatter: XLA's CPU sort with its comparator took 5 times as long for
-    ``[1024, 64]`` (docs/ALGORITHM.md 13)."""
+    ``[1024, 64]`` (docs/CASCADE.md)."""
     b, n = valid.shape
     v = valid.astype(jnp.int32)
     before = jnp.cumsum(v, axis=1) - v  # valid points before this one

@@ -74,7 +74,7 @@ class CascadeConfig:
     stage1_buckets: the paddings stage 1 runs at (:func:`stage1_sizes`: this many steps up to the batch's
     padding). Each chunk of similar-sized maps runs the whole stage (hypotheses, fits, relabel,
     certification) at the smallest that holds it; each is one more branch to compile (the choice of 4:
-    docs/ALGORITHM.md §13);
+    docs/CASCADE.md);
     fast_first_fit: with a known optical centre, stage 1's first camera fit (from the hypothesis' labels,
     before the relabel) is :func:`~mvdt_jax.attitude.fit_attitude_one`'s LAPACK-free ``fast`` fit. It
     only chooses the relabel's camera;
@@ -91,7 +91,7 @@ class CascadeConfig:
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it);
     stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: improved mode's 2, or what
     ``**overrides`` gave). The undecided maps are mostly the small ones, so they gain from a finer ladder
-    than the whole batch does (docs/ALGORITHM.md §13).
+    than the whole batch does (docs/CASCADE.md).
     """
 
     stage1_lam: int = 4
@@ -235,7 +235,7 @@ def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, si
     that holds its valid points, the whole stage: hypotheses, camera fit, relabel and certification
     (one branch of a ``lax.switch`` per size). ``squeeze`` (``B == 1``): one map's fields, without the
     batch axis (for one frame, a separate trimming call is a sizeable part of the latency:
-    docs/ALGORITHM.md §13)."""
+    docs/CASCADE.md)."""
     def per_device(db, xy, valid, keys, cameras, flux):
         b, n = xy.shape[:2]
         c = min(chunk, b)
@@ -495,7 +495,7 @@ def _stage1_setup(cc: CascadeConfig, overrides: dict) -> tuple[MVDTConfig, RunOp
 @lru_cache(maxsize=64)
 def _stage1_setup_cached(cc: CascadeConfig, override_items: tuple) -> tuple[MVDTConfig, RunOptions]:
     """:func:`_stage1_setup` once per configuration: building and validating the two dataclasses on
-    every call is a visible part of one frame's latency (docs/ALGORITHM.md §13)."""
+    every call is a visible part of one frame's latency (docs/CASCADE.md)."""
     return _stage1_setup(cc, dict(override_items))
 
 

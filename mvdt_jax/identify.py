@@ -150,7 +150,7 @@ def select_references(xy, valid, key, n_refs: int, rule: str, draws=None):
         centroid = (w[:, None] * xy).sum(0) / jnp.maximum(w.sum(), 1.0)
         score = jnp.where(valid, jnp.sum((xy - centroid) ** 2, axis=-1), jnp.inf)
     # a few references: successive minima (a stable argsort's picks, ties by index) instead of sorting
-    # every point: XLA's CPU sort is slow for short rows (docs/ALGORITHM.md 13)
+    # every point: XLA's CPU sort is slow for short rows (docs/CASCADE.md)
     ref = (smallest_k(jnp.where(jnp.isnan(score), jnp.inf, score), n_refs)[1] if n_refs < TOP_K_FROM
            else jnp.argsort(score)[:n_refs])
     return ref, valid[ref]
@@ -182,7 +182,7 @@ def _top_smallest(d, n: int):
     """The ``n`` smallest entries of ``d [Q, W]`` per row, ascending (ties: lower column first), as
     ``(values [Q, n], columns [Q, n] int32)``: fewer than ``TOP_K_FROM`` by
     :func:`~mvdt_jax.features.smallest_k` (successive minima, several times faster than ``lax.top_k``
-    over a window of 128-256 columns on XLA's CPU, the same picks; docs/ALGORITHM.md §13), more by
+    over a window of 128-256 columns on XLA's CPU, the same picks; docs/CASCADE.md), more by
     ``lax.top_k``."""
     if n >= TOP_K_FROM:
         neg, j = jax.lax.top_k(-d, n)
@@ -407,7 +407,7 @@ def relabel_near(xy, valid, att, db: GuideDatabase, cfg: MVDTConfig):
     """:func:`relabel`'s labels ``[N]`` and, from the same distances, the arcsec from each point to the
     nearest catalog star the camera ``att`` projects in front of it ``[N]`` (inf for an invalid point or
     none). The distances are formed per coordinate and the argmins as a min and a first-index min,
-    which XLA runs faster than ``argmin`` over ``[N, F]`` (docs/ALGORITHM.md §13; the same labels as
+    which XLA runs faster than ``argmin`` over ``[N, F]`` (docs/CASCADE.md; the same labels as
     the argmin form, tests/test_cascade.py)."""
     # the catalog stars of the boresight's sky cell (a precomputed list, not a top-k over the catalog)
     cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]  # [F], -1 padding
