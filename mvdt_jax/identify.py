@@ -312,8 +312,13 @@ def verify(xy, valid, origin, aux, guide, db: GuideDatabase, box: float, strip: 
     cand_mag = cand[..., 2]
     inbox = ((jnp.abs(obs[:, None, 0] - cand[..., 0]) <= half)
              & (jnp.abs(obs[:, None, 1] - cand[..., 1]) <= half) & (cand_mag < jnp.inf) & valid[:, None])
-    m = jnp.argmin(jnp.where(inbox, cand_mag, jnp.inf), axis=1)  # the brightest; ties: the lowest X rank
-    hit = jnp.any(inbox, axis=1)
+    # the brightest; ties: the lowest X rank (argmin's pick as a min and a first-index min, which XLA's
+    # CPU code runs faster than argmin's variadic reduction; an empty box row gives 0, as argmin does)
+    mag_in = jnp.where(inbox, cand_mag, jnp.inf)
+    mag_min = jnp.min(mag_in, axis=1)
+    t_ = mag_in.shape[1]
+    m = jnp.minimum(jnp.min(jnp.where(mag_in == mag_min[:, None], jnp.arange(t_), t_), axis=1), t_ - 1)
+    hit = mag_min < jnp.inf  # a point in a box has a finite magnitude there
     labels = jnp.where(hit, g_idx[start + m], -1)
     chosen = jnp.take_along_axis(cand[..., :2], m[:, None, None], axis=1)[:, 0]
     offset = jnp.where(hit, jnp.max(jnp.abs(obs - chosen), axis=-1), jnp.inf)
