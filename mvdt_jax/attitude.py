@@ -207,14 +207,7 @@ def _gn_step(rot, qn, vn, w, cn, fn, free, unrolled: bool = False, n_par: int = 
     ][:n_par]
     jac = jnp.stack(cols)  # [P, N, 3]
     wj = jac * w[None, :, None]
-    if unrolled:  # the lower triangle only (what _cholesky_solve reads), mirrored
-        lo_i, lo_j = np.tril_indices(n_par)
-        lower = jnp.sum(wj[lo_i] * jac[lo_j], axis=(1, 2))
-        pos = np.zeros((n_par, n_par), np.int32)
-        pos[lo_i, lo_j] = pos[lo_j, lo_i] = np.arange(lo_i.size)
-        h = lower[pos]
-    else:
-        h = jnp.sum(wj[:, None] * jac[None], axis=(2, 3))
+    h = jnp.sum(wj[:, None] * jac[None], axis=(2, 3))
     g = jnp.sum(wj * e[None], axis=(1, 2))
     scale = jax.lax.rsqrt(jnp.maximum(jnp.diagonal(h), 1e-30))
     hs = h * scale[:, None] * scale[None, :]
