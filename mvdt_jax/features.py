@@ -131,6 +131,20 @@ def nearest_neighbours(xy, valid, k: int, rows=None):
     return jnp.where(ok, picks, 0).astype(jnp.int32), ok, dist2
 
 
+def min_first_index(d, axis: int):
+    """``(min, index)`` of ``d`` along ``axis`` (an int: the other axes stay): the minimum and the first
+    index holding it, ``argmin``'s pick for ``d`` without NaN (a row of +inf: index 0). Formed as a min
+    and a first-index min, which XLA's CPU code runs faster than ``argmin``'s variadic reduction; the
+    index is clipped into range (a row of NaN: some index, its value is NaN either way)."""
+    w = d.shape[axis]
+    v = jnp.min(d, axis=axis)
+    shape = [1] * d.ndim
+    shape[axis] = w
+    idx = jnp.arange(w, dtype=jnp.int32).reshape(shape)
+    j = jnp.min(jnp.where(d == jnp.expand_dims(v, axis), idx, w), axis=axis)
+    return v, jnp.minimum(j, w - 1)
+
+
 def smallest_k(d, k: int):
     """The ``k`` smallest entries of every row of ``d [..., W]``, ascending, as ``(values [..., k],
     columns [..., k] int32)``: successive row minima, each the first column among equal ones, then

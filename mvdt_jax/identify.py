@@ -49,7 +49,14 @@ from .config import (  # noqa: F401  (re-exported: the public names of the confi
     split_options,
 )
 from .database import GuideDatabase
-from .features import EDGE_COLUMNS, TRIANGLE1_COLUMNS, double_triangle, nearest_neighbours, smallest_k
+from .features import (
+    EDGE_COLUMNS,
+    TRIANGLE1_COLUMNS,
+    double_triangle,
+    min_first_index,
+    nearest_neighbours,
+    smallest_k,
+)
 from .geometry import sky_cell_jnp, standardise_jnp
 from .parity import MIRROR_FLIP, PARITIES, choose_parity, mark_mirrored, resolve_parity  # noqa: F401
 from .points import as_batch, check_points, pad_batch, trim_batch  # noqa: F401
@@ -312,12 +319,8 @@ def verify(xy, valid, origin, aux, guide, db: GuideDatabase, box: float, strip: 
     cand_mag = cand[..., 2]
     inbox = ((jnp.abs(obs[:, None, 0] - cand[..., 0]) <= half)
              & (jnp.abs(obs[:, None, 1] - cand[..., 1]) <= half) & (cand_mag < jnp.inf) & valid[:, None])
-    # the brightest; ties: the lowest X rank (argmin's pick as a min and a first-index min, which XLA's
-    # CPU code runs faster than argmin's variadic reduction; an empty box row gives 0, as argmin does)
-    mag_in = jnp.where(inbox, cand_mag, jnp.inf)
-    mag_min = jnp.min(mag_in, axis=1)
-    t_ = mag_in.shape[1]
-    m = jnp.minimum(jnp.min(jnp.where(mag_in == mag_min[:, None], jnp.arange(t_), t_), axis=1), t_ - 1)
+    # the brightest; ties: the lowest X rank (an empty box row gives 0, as argmin does)
+    mag_min, m = min_first_index(jnp.where(inbox, cand_mag, jnp.inf), axis=1)
     hit = mag_min < jnp.inf  # a point in a box has a finite magnitude there
     labels = jnp.where(hit, g_idx[start + m], -1)
     chosen = jnp.take_along_axis(cand[..., :2], m[:, None, None], axis=1)[:, 0]
@@ -418,15 +421,12 @@ def relabel_near(xy, valid, att, db: GuideDatabase, cfg: MVDTConfig):
     cand = db.field_index[sky_cell_jnp(att.rotation[:, 2], db.field_cells)]  # [F], -1 padding
     pxy, front = project_catalog(att, db.unit_vectors[jnp.maximum(cand, 0)])
     front = front & (cand >= 0)
-    n, f = xy.shape[0], cand.shape[0]
+    n = xy.shape[0]
     dx = xy[:, 0:1] - pxy[None, :, 0]
     dy = xy[:, 1:2] - pxy[None, :, 1]
     d = jnp.where(valid[:, None] & front[None, :], jnp.sqrt(dx * dx + dy * dy), jnp.inf)  # [N, F]
-    dmin = jnp.min(d, axis=1)
-    j = jnp.min(jnp.where(d == dmin[:, None], jnp.arange(f)[None, :], f), axis=1)  # first argmin
-    j = jnp.minimum(j, f - 1)  # a row of inf (argmin's 0): such a point is not labelled anyway
-    col = jnp.min(d, axis=0)
-    i_best = jnp.min(jnp.where(d == col[None, :], jnp.arange(n)[:, None], n), axis=0)  # [F]
+    dmin, j = min_first_index(d, axis=1)  # [N]; a row of inf: such a point is not labelled anyway
+    i_best = min_first_index(d, axis=0)[1]  # [F]; a column of inf: no point's nearest star
     mutual = i_best[j] == jnp.arange(n)
     tol_arcsec = jnp.clip(cfg.match_k * att.rms_arcsec, cfg.match_floor_arcsec, cfg.match_cap_arcsec)
     ok = valid & mutual & (dmin * att.plate_scale_arcsec <= tol_arcsec) & att.ok

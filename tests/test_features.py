@@ -85,3 +85,18 @@ def test_nearest_neighbours_match_numpy_with_ties_and_rows(seed):
     np.testing.assert_array_equal(r_idx, idx[rows])
     np.testing.assert_array_equal(r_ok, ok[rows])
     np.testing.assert_array_equal(r_d2, d2[rows])
+
+
+def test_min_first_index_is_argmin():
+    """min_first_index gives the minimum and argmin's pick (the first of tied minima; a row of +inf:
+    index 0) along either axis."""
+    from mvdt_jax.features import min_first_index
+
+    rng = np.random.default_rng(2)
+    d = rng.integers(0, 4, size=(9, 13)).astype(np.float32)  # many ties
+    d[2] = np.inf
+    d[:, 5] = np.inf
+    for axis in (0, 1):
+        v, j = min_first_index(jnp.asarray(d), axis=axis)
+        np.testing.assert_array_equal(np.asarray(j), np.argmin(d, axis=axis))
+        np.testing.assert_array_equal(np.asarray(v), np.min(d, axis=axis))
