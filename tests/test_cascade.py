@@ -63,8 +63,7 @@ def test_certified_maps_equal_full_path(runs):
     for f in ("n_matched", "identified", "reason", "attitude_ok"):
         np.testing.assert_array_equal(getattr(res, f)[st.certified], getattr(full, f)[st.certified])
     # stage 1's camera is the LAPACK-free fit to the same labels (fast_final_fit): the full path's
-    # default fit to float32 rounding, not bit for bit (over 1,700 12-degree maps, ad hoc: quaternions
-    # within 2.4e-7 and focal lengths within 3.6e-7 of it)
+    # default fit to float32 rounding, not bit for bit (the measured spread: docs/CASCADE.md)
     c = st.certified
     q1, qf = res.quaternion[c], full.quaternion[c]
     q1 = q1 * np.sign(np.sum(q1 * qf, axis=1, keepdims=True))
