@@ -131,17 +131,22 @@ def nearest_neighbours(xy, valid, k: int, rows=None):
     return jnp.where(ok, picks, 0).astype(jnp.int32), ok, dist2
 
 
-def min_first_index(d, axis: int):
+def min_first_index(d, axis: int, nan_first: bool = False):
     """``(min, index)`` of ``d`` along ``axis`` (an int: the other axes stay): the minimum and the first
     index holding it, ``argmin``'s pick for ``d`` without NaN (a row of +inf: index 0). Formed as a min
     and a first-index min, which XLA's CPU code runs faster than ``argmin``'s variadic reduction; the
-    index is clipped into range (a row of NaN: some index, its value is NaN either way)."""
+    index is clipped into range (a row of NaN: some index, its value is NaN either way). ``nan_first``:
+    a row holding a NaN gives its first NaN, as ``argmin`` does (its min is NaN too), at one more
+    elementwise test."""
     w = d.shape[axis]
     v = jnp.min(d, axis=axis)
     shape = [1] * d.ndim
     shape[axis] = w
     idx = jnp.arange(w, dtype=jnp.int32).reshape(shape)
-    j = jnp.min(jnp.where(d == jnp.expand_dims(v, axis), idx, w), axis=axis)
+    hit = d == jnp.expand_dims(v, axis)
+    if nan_first:
+        hit = hit | jnp.isnan(d)
+    j = jnp.min(jnp.where(hit, idx, w), axis=axis)
     return v, jnp.minimum(j, w - 1)
 
 

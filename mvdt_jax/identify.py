@@ -267,9 +267,9 @@ def _window_search(f, f_ok, table_by_sum, sums, order, edges, window: int, n_can
     for c in range(table_by_sum.shape[0]):
         h_c = jax.vmap(lambda start, row=table_by_sum[c]: jax.lax.dynamic_slice_in_dim(row, start, w))(lo)
         d = d + jnp.abs(f[:, c:c + 1] - h_c)  # [Q, W]
-    if n_cand == 1:  # argmin: the first of equal minima, as top_k would pick
-        j = jnp.argmin(d, axis=1)[:, None]
-        s = jnp.take_along_axis(d, j, axis=1)
+    if n_cand == 1:  # argmin's pick (the first of equal minima, as top_k would pick; a NaN first)
+        s, j = min_first_index(d, axis=1, nan_first=True)
+        s, j = s[:, None], j[:, None]
     else:
         s, j = _top_smallest(d, n_cand)
     kbest = order[lo[:, None] + j]

@@ -100,3 +100,22 @@ def test_min_first_index_is_argmin():
         v, j = min_first_index(jnp.asarray(d), axis=axis)
         np.testing.assert_array_equal(np.asarray(j), np.argmin(d, axis=axis))
         np.testing.assert_array_equal(np.asarray(v), np.min(d, axis=axis))
+
+
+def test_min_first_index_nan_first_is_argmin_with_nan():
+    """With ``nan_first`` a row holding a NaN gives its first NaN and a NaN minimum, as ``np.argmin`` /
+    ``np.min`` do (the faithful window search's pick, ``n_cand = 1``); rows without NaN are unchanged."""
+    from mvdt_jax.features import min_first_index
+
+    rng = np.random.default_rng(3)
+    d = rng.integers(0, 4, size=(11, 13)).astype(np.float32)
+    d[rng.random(d.shape) < 0.15] = np.inf
+    d[rng.random(d.shape) < 0.1] = np.nan
+    d[0] = np.inf
+    d[1] = np.nan
+    d[2, 7:] = np.nan  # a NaN after the minimum: still the NaN
+    assert np.isnan(d).any(axis=1).sum() >= 3 and (~np.isnan(d).any(axis=1)).sum() >= 2
+    for axis in (0, 1):
+        v, j = min_first_index(jnp.asarray(d), axis=axis, nan_first=True)
+        np.testing.assert_array_equal(np.asarray(j), np.argmin(d, axis=axis))
+        np.testing.assert_array_equal(np.asarray(v), np.min(d, axis=axis))  # NaN where argmin took one
