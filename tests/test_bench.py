@@ -99,6 +99,31 @@ def test_helpers():
     assert cfg.name == "quick" and not cfg.peer and cfg.fovs == (16.0,)
 
 
+
+def test_summary_has_the_cascade_targets():
+    """perf.md's summary pairs the default cascade with tetra3rs on the same frames (same FOV and note)
+    and judges issue 14's targets from the rows, not from constants: a ratio under 2 and a map success
+    under tetra3rs's are "no", the latency is judged against 0.2 ms."""
+    res = bench.Results()
+    note = "sigma=2 phi=2"
+    kw = dict(fov=12.0, protocol="sensor", note=note)
+    res.add("cascade", "cascade default", "maps_per_s", 1500.0, "1/s", mode="improved", **kw)
+    res.add("cascade", "tetra3rs brightest (1 process)", "frames_per_s", 1000.0, "1/s", **kw)
+    res.add("cascade", "tetra3rs brightest (1 process)", "frames_per_s", 10.0, "1/s", fov=16.0,
+            protocol="sensor", note=note)  # another FOV: not paired with the 12° cascade
+    res.add("cascade", "cascade default", "label_agreement", 1.0, **kw)
+    res.add("cascade", "cascade default", "map_success", 0.80, **kw)
+    res.add("cascade", "cascade default", "wrong_id_rate", 0.0, **kw)
+    res.add("cascade", "tetra3rs brightest (1 process)", "map_success", 0.85, **kw)
+    res.add("cascade", "cascade default", "latency_ms", 0.15, "ms", fov=12.0, protocol="sensor")
+    rows = {r[0]: r for r in _md_tables(bench.summary(res))[0][1:]}
+    ratio = rows["improved cascade throughput / tetra3rs (brightest, 1 process), sensor 12°, σ=2 φ=2"]
+    assert ratio[2].startswith("1.50× (1,500 against 1,000") and ratio[3] == "**no**"
+    quality = rows["cascade labels = λ=N, map success, wrong-ID, sensor 12°, σ=2 φ=2"]
+    assert "80.00 % (tetra3rs 85.00 %)" in quality[2] and quality[3] == "**no**"
+    assert rows["single-frame latency, cascade, sensor 12°"][3] == "yes"
+    assert len([k for k in rows if k.startswith("improved cascade throughput")]) == 1
+
 @pytest.mark.slow
 def test_cascade_buckets_table(tmp_path):
     """experiments/cascade_buckets.py writes one row per ladder; every ladder gives the default's labels

@@ -64,10 +64,11 @@ def _map_ok(labels, truth, valid):
     return np.all((labels == truth) | ~valid, axis=1) & valid.any(axis=1)
 
 
-def _tetra3rs_row(bench: Bench, fov, xy, valid, truth, parity, rate0, setting) -> list | None:
+def _tetra3rs_row(bench: Bench, fov, xy, valid, truth, parity, rate0, setting, note) -> list | None:
     """tetra3rs on the same frames through the solver registry (one process, brightest first with the
     true magnitudes, as perf.md's "with brightness"): its own solve time summed over the frames (our
-    conversion excluded), best of ``repeats`` runs. ``None`` when tetra3rs is not installed."""
+    conversion excluded), best of ``repeats`` runs. ``None`` when tetra3rs is not installed. ``note``: the
+    results rows' note, the cascade rows' of the same frames (the summary pairs them)."""
     mj = bench.mj
     if not mj.SOLVERS["tetra3rs"].available():
         return None
@@ -82,8 +83,10 @@ def _tetra3rs_row(bench: Bench, fov, xy, valid, truth, parity, rate0, setting) -
     rate = xy.shape[0] / own_s
     ev = mj.evaluate(runs[-1].labels, truth, valid)
     solved = float(np.mean(runs[-1].identified))
-    bench.res.add("cascade", "tetra3rs brightest (1 process)", "frames_per_s", rate, "1/s", fov=fov,
-                  protocol="sensor", note=setting)
+    for metric, value, unit in (("frames_per_s", rate, "1/s"), ("map_success", ev["map_success"], ""),
+                                ("wrong_id_rate", ev["wrong_id_rate"], "")):
+        bench.res.add("cascade", "tetra3rs brightest (1 process)", metric, value, unit, fov=fov,
+                      protocol="sensor", note=note)
     return [setting, f"tetra3rs, brightest first, 1 process ({100 * solved:.1f} % solved)", rate,
             f"{rate / rate0:.2f}×", "–", "–", "–", "–", f"{100 * ev['map_success']:.2f} %",
             f"{100 * ev['wrong_id_rate']:.4f} %"]
@@ -196,7 +199,7 @@ def section_cascade(bench: Bench):
                                       verdict, int((lab[i] != flab[i]).sum())])
             rows.append(_no_focal_row(bench, db, xy, valid, truth, kw, setting))
             peer = _tetra3rs_row(bench, fov, xy, valid, truth, parity, b / statistics.median(times["λ=N"]),
-                                 setting)
+                                 setting, f"sigma={sigma} phi={phi}")
             if peer is not None:
                 rows.append(peer)
             if (sigma, phi) == (0, 0):

@@ -75,6 +75,42 @@ def run(cfg: BenchConfig, command: str = "") -> Results:
     return res
 
 
+def _cascade_summary(sel) -> list:
+    """Issue 14's targets for the default cascade (section 7), per FOV and (σ, φ): its throughput against
+    tetra3rs on the same frames (brightest first, one process), and its labels, map success and wrong-ID
+    rate; and the single-frame latency."""
+    rows = []
+    peer = {(r["fov_deg"], r["note"]): r["value"] for r in sel("cascade", "frames_per_s",
+                                                            "tetra3rs brightest (1 process)")}
+    peer_ok = {(r["fov_deg"], r["note"]): r["value"] for r in sel("cascade", "map_success",
+                                                               "tetra3rs brightest (1 process)")}
+    mine = {(m, r["fov_deg"], r["note"]): r["value"] for m in ("label_agreement", "map_success",
+                                                               "wrong_id_rate")
+            for r in sel("cascade", m, "cascade default")}
+    for r in sel("cascade", "maps_per_s", "cascade default"):
+        key = (r["fov_deg"], r["note"])
+        where = f"sensor {r['fov_deg']:g}°, {r['note'].replace('sigma', 'σ').replace('phi', 'φ')}"
+        if key in peer:
+            v = r["value"] / peer[key]
+            rows.append([f"improved cascade throughput / tetra3rs (brightest, 1 process), {where}", "≥ 2",
+                         f"{_fmt(v)}× ({_fmt(r['value'])} against {_fmt(peer[key])} /s)",
+                         "yes" if v >= TARGETS["peer_ratio"] else "**no**"])
+        agree, ok, wrong = (mine.get((m, *key)) for m in ("label_agreement", "map_success", "wrong_id_rate"))
+        if None in (agree, ok, wrong):
+            continue
+        ok_peer = peer_ok.get(key)
+        met = agree >= 0.999 and wrong <= 1e-4 and (ok_peer is None or ok >= ok_peer)
+        vs = "" if ok_peer is None else f" (tetra3rs {100 * ok_peer:.2f} %)"
+        rows.append([f"cascade labels = λ=N, map success, wrong-ID, {where}",
+                     "≥ 99.9 %, ≥ tetra3rs's, ≤ 0.01 %",
+                     f"{100 * agree:.3f} %, {100 * ok:.2f} %{vs}, {100 * wrong:.4f} %",
+                     "yes" if met else "**no**"])
+    for r in sel("cascade", "latency_ms", "cascade default"):
+        rows.append([f"single-frame latency, cascade, sensor {r['fov_deg']:g}°", "≤ 0.2 ms",
+                     f"{_fmt(r['value'])} ms", "yes" if r["value"] <= 0.2 else "**no**"])
+    return rows
+
+
 def summary(res: Results) -> str:
     """The issue's targets against what this run measured (one row per target and FOV/mode)."""
     rows = []
@@ -115,6 +151,7 @@ def summary(res: Results) -> str:
                 "yes" if r["value"] >= 4e4 else "**no**",
             ]
         )
+    rows += _cascade_summary(sel)
     for r in sel("paper", "time_per_map_s"):
         paper = PAPER_TIME_S.get((float(r["fov_deg"]), None if r["lam"] == "N" else int(r["lam"])))
         if paper:
