@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gc
 import json
 import os
 import platform
@@ -37,6 +38,15 @@ SECTION_FUNCTIONS = {
 SECTIONS = tuple(SECTION_FUNCTIONS)  # in run order: peer, paper, resources, limit, scaling, devices, cascade
 
 
+def _memory_maps() -> int | None:
+    """This process's memory mappings (Linux: lines of ``/proc/self/maps``), ``None`` elsewhere."""
+    try:
+        with open("/proc/self/maps") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
+
+
 def run(cfg: BenchConfig, command: str = "") -> Results:
     import jax
 
@@ -62,7 +72,15 @@ def run(cfg: BenchConfig, command: str = "") -> Results:
             res.note(f"section {name} failed: {e!r}")
             res.section(f"## {name}\n\nFailed: `{e!r}`\n")
         timings[name] = time.perf_counter() - t
-        print(f"   {name}: {timings[name]:.0f} s", flush=True)
+        # every compiled kernel holds a few memory mappings: all sections' kernels in one process passed
+        # Linux's per-process limit (vm.max_map_count, 65,530) and XLA crashed in the cascade section
+        # ("LLVM compilation error: Cannot allocate memory", then SIGSEGV; docs/EXPERIMENTS.md). No
+        # section reuses another's kernels, so each starts from cleared caches.
+        jax.clear_caches()
+        gc.collect()
+        maps = _memory_maps()
+        after = "" if maps is None else f" ({maps:,} memory maps after)"
+        print(f"   {name}: {timings[name]:.0f} s{after}", flush=True)
     env["loadavg_end"] = _loadavg()
     env["wall_s"] = time.perf_counter() - t_start
     for k, v in timings.items():
