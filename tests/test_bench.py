@@ -99,7 +99,6 @@ def test_helpers():
     assert cfg.name == "quick" and not cfg.peer and cfg.fovs == (16.0,)
 
 
-
 def test_summary_has_the_cascade_targets():
     """perf.md's summary pairs the default cascade with tetra3rs on the same frames (same FOV and note)
     and judges issue 14's targets from the rows, not from constants: a ratio under 2 and a map success
@@ -123,6 +122,7 @@ def test_summary_has_the_cascade_targets():
     assert "80.00 % (tetra3rs 85.00 %)" in quality[2] and quality[3] == "**no**"
     assert rows["single-frame latency, cascade, sensor 12°"][3] == "yes"
     assert len([k for k in rows if k.startswith("improved cascade throughput")]) == 1
+
 
 @pytest.mark.slow
 def test_cascade_buckets_table(tmp_path):
