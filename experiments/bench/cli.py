@@ -72,10 +72,9 @@ def run(cfg: BenchConfig, command: str = "") -> Results:
             res.note(f"section {name} failed: {e!r}")
             res.section(f"## {name}\n\nFailed: `{e!r}`\n")
         timings[name] = time.perf_counter() - t
-        # every compiled kernel holds a few memory mappings: with all sections' kernels kept, XLA crashed
-        # in the cascade section ("LLVM compilation error: Cannot allocate memory", then SIGSEGV), past
-        # Linux's per-process limit (vm.max_map_count; the count per kernel: docs/CASCADE.md, session
-        # 13). No section reuses another's kernels, so each starts from cleared caches.
+        # every compiled kernel holds memory mappings: with all sections' kernels kept, XLA crashes past
+        # Linux's per-process limit (vm.max_map_count; "LLVM compilation error: Cannot allocate memory",
+        # docs/CASCADE.md). No section reuses another's kernels, so each starts from cleared caches.
         jax.clear_caches()
         gc.collect()
         maps = _memory_maps()
