@@ -32,10 +32,10 @@ import numpy as np
 
 import mvdt_jax as mj
 from experiments.records import environment
+from mvdt_jax import Camera, Frame, Solver
 from mvdt_jax.attitude import project_catalog
 from mvdt_jax.database_cache import load_or_build_database
 from mvdt_jax.image import extract_centroids, read_image
-from mvdt_jax.solve import Camera, Frame, solve_frames
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,8 +94,8 @@ def measure_camera(name, spec, data_dir: Path) -> dict:
         k = min(len(c.flux), MAX_SOURCES)  # ... the brightest, as the CLI keeps them, for the solution
         frames.append(Frame(everything[-1].point_ids[:k], c.xy_px[:k], c.flux[:k], p))
     (h, w), = shapes
-    cam = Camera(float(spec["fov_deg"]), int(w), int(h))
-    sols = solve_frames(frames, cam, catalog="hipparcos")
+    cam = Camera(width_px=int(w), height_px=int(h), fov_deg=float(spec["fov_deg"]))
+    sols = Solver(cam, catalog="hipparcos").solve_many(frames)
     sky = mj.load_catalog("hipparcos", mag_limit=SKY_MAG)
     star_mag, star_det, det_mag, resid, n_det = [], [], [], [], []
     for sol, fa in zip(sols, everything, strict=True):
@@ -136,11 +136,12 @@ def simulate_preset(name: str, n_frames: int = 500, seed: int = 0) -> dict:
     from mvdt_jax.camera_sim import load_camera_preset
 
     # every detection (no brightest-K cut), as the census of the real frames counts them
-    cam = dataclasses.replace(load_camera_preset(name), max_detections=CENSUS_DETECTIONS)
+    cam, det, _ = load_camera_preset(name)
+    det = dataclasses.replace(det, max_detections=CENSUS_DETECTIONS)
     sky = mj.load_catalog("hipparcos", mag_limit=SKY_MAG)
     guide = mj.load_catalog("hipparcos", mag_limit=max(DEPTHS))
     db = load_or_build_database(guide, float(cam.fov_deg), cache_dir=None)
-    maps = mj.simulate(db, seed, n_maps=n_frames, protocol="camera", camera=cam, sky=sky,
+    maps = mj.simulate(db, seed, n_maps=n_frames, protocol="camera", camera=cam, detector=det, sky=sky,
                        n_max=CENSUS_DETECTIONS)
     valid, truth = np.asarray(maps.valid), np.asarray(maps.truth)
     kind = np.asarray(maps.info["kind"])
@@ -152,29 +153,26 @@ def simulate_preset(name: str, n_frames: int = 500, seed: int = 0) -> dict:
         "camera": name, "n_frames": n_frames, "detections_per_frame": n_det.tolist(),
         "fraction_in_catalog": {f"{d:g}": float(np.sum(valid & (mag <= d)) / valid.sum()) for d in DEPTHS},
         "fraction_false": float(np.sum(valid & (kind == 3)) / valid.sum()),
-        "detect_mag50": cam.detect_mag50, "detect_width_mag": cam.detect_width_mag,
-        "centroid_noise_px": cam.centroid_noise_px, "centroid_ref_mag": cam.centroid_ref_mag,
+        "detect_mag50": det.detect_mag50, "detect_width_mag": det.detect_width_mag,
+        "centroid_noise_px": det.centroid_noise_px, "centroid_ref_mag": det.centroid_ref_mag,
     }
 
 
 def solve_rate_simulated(name: str, n_frames: int = 200, seed: int = 1) -> dict:
     """Frames of the preset (its brightest ``max_detections`` kept, as the CLI keeps them) solved exactly as
-    the real ones (:func:`mvdt_jax.solve.solve_frames`, automatic depth), the optical centre at the
+    the real ones (:class:`mvdt_jax.Solver`, automatic depth), the optical centre at the
     simulator's (W/2, H/2): the fraction identified and the wrong labels, beside the real frames'."""
     from mvdt_jax.camera_sim import load_camera_preset
     from mvdt_jax.metrics import wilson_interval
 
-    cam = load_camera_preset(name)
+    cam, det, _ = load_camera_preset(name)
     sky = mj.load_catalog("hipparcos", mag_limit=SKY_MAG)
-    centre = (cam.width_px / 2, cam.height_px / 2)
-    camera = Camera(float(cam.fov_deg), cam.width_px, cam.height_px, centre_px=centre)
-    depth = None
     guide = mj.load_catalog("hipparcos", mag_limit=max(DEPTHS))
     db = load_or_build_database(guide, float(cam.fov_deg), cache_dir=None)
-    maps = mj.simulate(db, seed, n_maps=n_frames, protocol="camera", camera=cam, sky=sky)
+    maps = mj.simulate(db, seed, n_maps=n_frames, protocol="camera", camera=cam, detector=det, sky=sky)
     valid, xy = np.asarray(maps.valid), np.asarray(maps.xy, np.float64)
     frames = [Frame(np.arange(int(v.sum())).astype(str), p[v]) for p, v in zip(xy, valid, strict=True)]
-    sols = solve_frames(frames, camera, catalog="hipparcos", mag_limit=depth)
+    sols = Solver(maps.camera, catalog="hipparcos").solve_many(frames)  # optical axis (W/2, H/2)
     depth = sols[0].summary["mag_limit"]
     cat = mj.load_catalog("hipparcos", mag_limit=depth)
     truth, kind = np.asarray(maps.truth), np.asarray(maps.info["kind"])
@@ -235,7 +233,7 @@ def write_table(out: Path, cams: list, env: dict, sims: list | None = None,
         from mvdt_jax.metrics import wilson_interval
 
         lines += ["", "Solve rate, real beside simulated (the simulated frames solved exactly as the real "
-                  "ones: `mvdt_jax.solve.solve_frames`, automatic depth; 95 % Wilson intervals):", "",
+                  "ones: `mvdt_jax.Solver`, automatic depth; 95 % Wilson intervals):", "",
                   "| camera | real frames identified | simulated frames identified | simulated labels "
                   "wrong |",
                   "|---|---|---|---|"]

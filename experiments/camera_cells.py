@@ -5,7 +5,7 @@
 
 A cell is a (guide catalog depth, detection limit) pair: the guide database is Hipparcos to V <= depth
 (at the camera's FOV), and the frames come from :func:`mvdt_jax.simulate` with ``protocol="camera"``:
-the camera preset (``conf/camera/``) with its 50 % detection magnitude set to the limit, seeing the
+the camera preset (``mvdt_jax/data/camera/``) with its 50 % detection magnitude set to the limit, seeing the
 Hipparcos sky to ``sky_mag``. MVDT-SI is given the optical centre and (improved mode) the focal length a
 real camera knows. Truth: the guide id, or -1 for a false detection and for a real star the guide
 catalog does not hold; the records count the two apart. One record per cell (resumable), as the sweep's.
@@ -26,8 +26,7 @@ from tqdm import tqdm
 import mvdt_jax as mj
 from experiments import records
 from mvdt_jax import compile_cache
-from mvdt_jax.config import split_database_options
-from mvdt_jax.database_cache import load_or_build_database
+from mvdt_jax.camera_sim import camera_fields, split_camera_fields
 
 log = logging.getLogger("sweep")
 KIND_GUIDE, KIND_NOT_IN_CATALOG, KIND_FALSE, KIND_BLEND = 1, 2, 3, 4
@@ -52,30 +51,27 @@ def record_name(s, camera: dict, depth: float, limit: float) -> str:
 
 
 def camera_model(cfg_camera):
-    """The validated :class:`~mvdt_jax.camera_sim.CameraModel` of a camera config; ``ValueError``
-    (one line) when it is impossible."""
-    from mvdt_jax.camera_sim import CameraModel
-
+    """The simulated instrument of a camera config (a flat mapping of camera and detector fields):
+    ``(Camera, Detector, name)``; ``ValueError`` (one line) when it is impossible."""
     try:
-        base = CameraModel.from_dict(dict(cfg_camera))
-        base.validate()
+        return split_camera_fields(dict(cfg_camera))
     except (TypeError, ValueError) as exc:
         raise ValueError(f"invalid camera: {exc}") from None
-    return base
 
 
 def camera_frames(db, base, limit: float, seed: int, n_maps: int, sky):
     """The frames of a limit's cells and the key for the identifier's reference draws: ``n_maps`` frames
-    of camera ``base`` with its 50 % detection magnitude at ``limit``, labelled with ``db``'s guide ids.
-    The frames depend on the limit only, so every depth (and every app) sees the same frames; frame ``b``
-    is the same for any ``n_maps > b``."""
-
-    cam = dataclasses.replace(base, detect_mag50=limit)
+    of the instrument ``base`` (``(Camera, Detector, name)``, :func:`camera_model`) with its 50 %
+    detection magnitude at ``limit``, labelled with ``db``'s guide ids. The frames depend on the limit
+    only, so every depth (and every app) sees the same frames; frame ``b`` is the same for any
+    ``n_maps > b``."""
+    cam, det, _ = base
+    det = dataclasses.replace(det, detect_mag50=limit)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), round(100 * limit))
     key_maps, key_refs = jax.random.split(key)
     try:
-        maps = mj.simulate(db, key_maps, n_maps=n_maps, protocol="camera", camera=cam, sky=sky,
-                           n_max=base.max_detections)
+        maps = mj.simulate(db, key_maps, n_maps=n_maps, protocol="camera", camera=cam, detector=det, sky=sky,
+                           n_max=det.max_detections)
     except ValueError as exc:
         raise ValueError(f"simulate refused limit={limit:g}: {exc}") from None
     return maps, key_refs
@@ -104,7 +100,8 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
         raise ValueError(f"protocol=camera needs catalog=hipparcos (a guide catalog of each depth), got "
                          f"{s.catalog}")
     base = camera_model(cfg_camera)
-    camera = dataclasses.asdict(base)
+    cam, _, cam_name = base
+    camera = camera_fields(*base)
     cells = camera_cells(depths, limits)
     names = {c: record_name(s, camera, *c) for c in cells}
     done = {}
@@ -113,7 +110,7 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
         if isinstance(rec, dict) and rec.get("star_accuracy") is not None:
             done[c] = rec
     todo = [c for c in cells if c not in done]
-    log.info("camera %s, %s %s: %d cells, %d done, %d to run", base.name, s.algorithm, s.mode_label or "",
+    log.info("camera %s, %s %s: %d cells, %d done, %d to run", cam_name, s.algorithm, s.mode_label or "",
              len(cells), len(done), len(todo))
     if not todo:
         return [done[c] for c in cells]
@@ -121,24 +118,16 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
     compile_cache.enable(s.compilation_cache)
     sky = mj.load_catalog("hipparcos", mag_limit=float(s.extra["sky_mag"]))
     env = {**records.environment(), **source}
-    fov = float(base.fov_deg)
-    centre = (base.width_px / 2.0, base.height_px / 2.0)
-    focal = (base.width_px / 2.0) / np.tan(np.radians(fov) / 2.0)
-    # what the sweep's MVDT-SI is told: the frame's optical centre and (used by improved mode) focal length
-    map_camera = mj.MapCamera(parity="physical", width_px=base.width_px, height_px=base.height_px,
-                              centre_px=centre, focal_px=focal)
-    options, db_options = split_database_options(s.options)
-    bar = tqdm(total=len(cells), initial=len(done), desc=f"camera {base.name} {s.mode_label}", unit="cell",
+    fov = float(cam.fov_deg)
+    ident = mj.identifier("svst_si" if s.algorithm_id == "svst" else f"mvdt_{s.mode}", lam=s.lam, **s.options)
+    bar = tqdm(total=len(cells), initial=len(done), desc=f"camera {cam_name} {s.mode_label}", unit="cell",
                disable=not s.progress, file=sys.stderr, dynamic_ncols=True)
     try:
         for depth in sorted({d for d, _ in todo}):
             t0 = time.perf_counter()
             cat = mj.load_catalog("hipparcos", mag_limit=depth)
-            db = load_or_build_database(cat, fov, skip_ranks=int(db_options.get("skip_ranks", 4)))
+            db = ident.build_database(cat, fov, cache_dir="auto")
             db_s = time.perf_counter() - t0
-            solver_id = "svst_si" if s.algorithm_id == "svst" else f"mvdt_{s.mode}"
-            solver = mj.make_solver(solver_id, None, fov, database=db, lam=s.lam, check=True,
-                                    **options)
             warm = {}
             for limit in [v for d, v in todo if d == depth]:
                 maps, key_refs = camera_frames(db, base, limit, s.seed, s.n_maps, sky)
@@ -150,11 +139,14 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
                 # the measured fluxes: used by reference="brightest" only (algorithm.options)
                 flux = np.pad(np.asarray(maps.info["flux"]), ((0, pad), (0, 0)))
 
-                def call(b, xy=xy, valid=valid, flux=flux, key_refs=key_refs, solver=solver, bs=bs):
+                # what MVDT-SI is told: the frame's optical centre and (used by improved mode) focal length
+                def call(b, xy=xy, valid=valid, flux=flux, key_refs=key_refs, camera=maps.camera, bs=bs,
+                         db=db):
                     t = time.perf_counter()
                     sl = slice(b * bs, (b + 1) * bs)
-                    batch = mj.MapBatch(xy[sl], valid[sl], flux=flux[sl], key=jax.random.fold_in(key_refs, b))
-                    return solver.solve(batch, map_camera), time.perf_counter() - t
+                    res = mj.solve(ident, db, xy[sl], valid[sl], camera=camera, flux=flux[sl],
+                                   key=jax.random.fold_in(key_refs, b))
+                    return jax.block_until_ready(res), time.perf_counter() - t
 
                 if "first_s" not in warm:
                     _, warm["first_s"] = call(0)
@@ -169,7 +161,7 @@ def run_camera_sweep(s, cfg_camera: dict, depths, limits, metric_keys, source: d
                 steady = statistics.median(times)
                 rec = dict(experiment="sweep", algorithm=s.algorithm, mode=s.mode_label, protocol="camera",
                            catalog=s.catalog, fov_deg=fov, sigma=0, phi=0, n_maps=s.n_maps, seed=s.seed,
-                           camera=camera, camera_name=base.name, catalog_mag_limit=depth, detect_limit=limit,
+                           camera=camera, camera_name=cam_name, catalog_mag_limit=depth, detect_limit=limit,
                            sky_mag=float(s.extra["sky_mag"]), scale_given=False,
                            **{k: m[k] for k in metric_keys},
                            **camera_counts(labels, truth, valid_m, np.asarray(maps.info["kind"])),

@@ -26,16 +26,16 @@ Outputs (:func:`write_outputs`; also run by ``experiments/report.py``):
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import statistics
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import hydra
 import jax
+import jax.numpy as jnp
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
@@ -43,7 +43,8 @@ import mvdt_jax as mj
 from experiments import compare_tables, records, sweep
 from experiments.compare_tables import write_outputs  # noqa: F401  (the app's outputs)
 from experiments.records import library_source
-from mvdt_jax import compile_cache, solvers
+from mvdt_jax import compile_cache
+from mvdt_jax.camera_sim import camera_fields
 from mvdt_jax.database_cache import load_or_build_database
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,15 +73,15 @@ log = logging.getLogger("compare")
 
 @dataclass(frozen=True)
 class Algo:
-    id: str  # the key of mvdt_jax.solvers.SOLVERS
+    id: str  # the key of mvdt_jax.IDENTIFIERS
     name: str  # the record's "algorithm"
     kind: str  # mvdt | baseline | peer: what the protocol tells it (Runner.camera_for)
     mode: str | None = None
 
 
-# the solvers compared (mvdt_jax.solvers.SOLVERS; SVST-SI is the sweep's; the cascade has the same labels
+# the identifiers compared (mvdt_jax.IDENTIFIERS; SVST-SI is the sweep's; the cascade has the same labels
 # as mvdt_improved where it certifies a map, and records named as improved mode's would collide)
-ALGORITHMS = {k: Algo(k, e.name, e.family, e.mode) for k, e in solvers.SOLVERS.items()
+ALGORITHMS = {k: Algo(k, e.name, e.family, getattr(e, "mode", None)) for k, e in mj.IDENTIFIERS.items()
               if k not in ("svst_si", "mvdt_cascade")}
 
 
@@ -246,52 +247,48 @@ def record_name(algo: Algo, protocol, catalog, fov, sigma, phi, n_maps, seed, or
 
 
 class Runner:
-    """One algorithm on one (protocol, FOV): its solver (``mvdt_jax.solvers``), with its database, and
-    what the protocol tells it of the camera."""
+    """One algorithm on one (protocol, FOV): its identifier (``mvdt_jax.IDENTIFIERS``), with its database,
+    and what the protocol tells it of the camera."""
 
     def __init__(self, algo: Algo, cat, mdb, protocol: str, fov: float, batch_size: int, seed: int,
                  camera=None):
         self.algo, self.protocol, self.fov, self.bs, self.seed = algo, protocol, fov, batch_size, seed
-        self.camera = camera  # protocol="camera": the CameraModel the frames came from
+        self.camera = camera  # protocol="camera": the frames' camera
         t0 = time.perf_counter()
-        self.solver = solvers.make_solver(algo.id, cat, fov, database=mdb if algo.kind == "mvdt" else None)
-        self.db_bytes = self.solver.database_bytes
+        options = {"check": False} if algo.kind == "mvdt" else {}
+        self.ident = mj.identifier(algo.id, **options)
+        self.db = mdb if algo.kind == "mvdt" else self.ident.build_database(cat, fov)
+        self.db_bytes = self.ident.database_bytes(self.db)
         self.build_s = time.perf_counter() - t0
 
-    def frame_size(self) -> dict:
-        if self.camera is None:
-            return {"width_px": SENSOR_WIDTH_PX, "height_px": SENSOR_WIDTH_PX}
-        return {"width_px": self.camera.width_px, "height_px": self.camera.height_px}
-
-    def camera_for(self, info, parity, sl) -> solvers.MapCamera:
-        """What the protocol tells this algorithm of the maps ``sl``: baselines the true geometry (the
-        paper's scale or the focal length); MVDT-SI the optical centre of pixel frames, as the sweep
-        does, and on camera frames improved mode also the focal length (camera_cells.py); peers the
-        frame size."""
+    def camera_for(self, maps_camera, sl) -> mj.Camera:
+        """What the protocol tells this algorithm of the maps ``sl`` (their camera ``maps_camera``):
+        baselines the true geometry (the paper's per-map scale or the focal length); MVDT-SI the optical
+        centre of pixel frames, as the sweep does, and on camera frames improved mode also the focal
+        length (camera_cells.py); peers the frame size (their database has the FOV)."""
+        cam = maps_camera
         if self.protocol == "paper":
             if self.algo.kind == "baseline":
-                return solvers.MapCamera(parity=parity, scale=np.asarray(info["scale"])[sl])
-            return solvers.MapCamera(parity=parity)
-        frame = self.frame_size()
-        if self.algo.kind == "baseline":
-            return solvers.MapCamera(parity=parity, **frame, focal_px=np.asarray(info["f_px"])[sl])
-        if self.algo.kind == "peer":
-            return solvers.MapCamera(parity=parity, **frame)
-        centre = (frame["width_px"] / 2.0, frame["height_px"] / 2.0)
-        focal = self.camera.f_px if self.protocol == "camera" and self.algo.mode == "improved" else None
-        return solvers.MapCamera(parity=parity, **frame, centre_px=centre, focal_px=focal)
+                return replace(cam, focal_px=np.asarray(cam.focal_px)[sl])
+            return cam.told(focal=False)
+        if self.algo.kind != "mvdt":
+            return cam
+        return cam.told(focal=self.protocol == "camera" and self.algo.mode == "improved")
 
-    def __call__(self, xy, valid, truth, info, parity, order=None):
-        """Labels ``[B, N]`` for the maps; returns (labels, seconds)."""
+    def __call__(self, xy, valid, truth, info, camera, order=None):
+        """Labels ``[B, N]`` for the maps of ``camera`` (the first ``B`` of its per-map focal lengths, for
+        paper-protocol maps); returns (labels, seconds)."""
         b = xy.shape[0]
+        if camera.focal_px is not None and np.ndim(camera.focal_px) > 0:
+            camera = replace(camera, focal_px=camera.focal_px[:b])
         t0 = time.perf_counter()
         # camera frames carry measured fluxes: brightness comes from them, not the catalog
         flux = info.get("flux") if (self.algo.kind == "mvdt" or self.camera is not None) else None
         if self.algo.kind != "mvdt":
-            solver = self.solver.with_order(order) if order else self.solver
-            maps = solvers.MapBatch(np.asarray(xy), np.asarray(valid), flux=flux, truth=np.asarray(truth),
-                                    key=self.seed)
-            self.last = solver.solve(maps, self.camera_for(info, parity, slice(None)))
+            ident = replace(self.ident, order=order) if order else self.ident
+            self.last = mj.solve(ident, self.db, np.asarray(xy), np.asarray(valid),
+                                 camera=self.camera_for(camera, slice(None)), flux=flux,
+                                 truth=np.asarray(truth), key=self.seed)
             return self.last.labels, time.perf_counter() - t0
         # MVDT-SI in batches of one shape (one compilation), map q's random choices from fold_in(key, q)
         bs = min(self.bs, b) if b > 1 else 1
@@ -299,12 +296,25 @@ class Runner:
         key = jax.random.PRNGKey(self.seed)
         for q in range(-(-b // bs)):
             sl = slice(q * bs, (q + 1) * bs)
-            part = solvers.MapBatch(xy[sl], valid[sl], flux=None if flux is None else flux[sl],
-                                    key=jax.random.fold_in(key, q))
-            n_part = part.xy.shape[0]
-            sol = self.solver.solve(solvers.pad_to(part, bs), self.camera_for(info, parity, sl))
-            out.append(sol.labels[:n_part])
+            part = [xy[sl], valid[sl], None if flux is None else flux[sl]]
+            n_part = part[0].shape[0]
+            xy_b, valid_b, flux_b = _pad_maps(part, bs)
+            sol = mj.solve(self.ident, self.db, xy_b, valid_b, camera=self.camera_for(camera, sl),
+                           flux=flux_b, key=jax.random.fold_in(key, q))
+            out.append(np.asarray(jax.block_until_ready(sol).labels)[:n_part])
         return np.concatenate(out), time.perf_counter() - t0
+
+
+def _pad_maps(arrays, b: int):
+    """``[xy, valid, flux]`` of a batch padded with empty maps to ``b`` maps (one shape: one compilation);
+    ``flux`` may be ``None``."""
+    def pad(a, value=0):
+        if a is None:
+            return None
+        a = jnp.asarray(a)
+        return jnp.pad(a, ((0, b - a.shape[0]),) + ((0, 0),) * (a.ndim - 1), constant_values=value)
+    xy, valid, flux = arrays
+    return pad(xy), pad(valid, False), pad(flux)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -353,7 +363,7 @@ def _jobs(s: Settings, protocol):
             continue
         if protocol == "paper":  # the peers need pixel frames with a known FOV
             continue
-        if not solvers.SOLVERS[algo.id].available():
+        if not mj.IDENTIFIERS[algo.id].available():
             log.warning("%s is not installed here: skipped (see docs/BASELINES.md)", algo.name)
             continue
         jobs += [(algo, o) for o in s.peer_orders]
@@ -379,8 +389,9 @@ def _run_camera_block(s: Settings) -> list[dict]:
     from experiments import camera_cells
 
     base = camera_cells.camera_model(s.camera)
-    camera = dataclasses.asdict(base)
-    fov = float(base.fov_deg)
+    cam, _, cam_name = base
+    camera = camera_fields(*base)
+    fov = float(cam.fov_deg)
     jobs = _jobs(s, "camera")
     names, done = {}, {}
     for algo, order in jobs:
@@ -392,7 +403,7 @@ def _run_camera_block(s: Settings) -> list[dict]:
             if _finished(rec):
                 done[k] = rec
     todo = [k for k in names if k not in done]
-    log.info("camera %s: %d cells, %d done, %d to run", base.name, len(names), len(done), len(todo))
+    log.info("camera %s: %d cells, %d done, %d to run", cam_name, len(names), len(done), len(todo))
     if not todo:
         return list(done.values())
     env = {**records.environment(), **_library(mj, library_source)}
@@ -410,12 +421,12 @@ def _run_camera_block(s: Settings) -> list[dict]:
                 first = algo.id not in runners
                 if first:
                     runners[algo.id] = Runner(algo, cat, mdb, "camera", fov, s.batch_size, s.seed,
-                                              camera=base)
+                                              camera=cam)
                 run, n = runners[algo.id], s.maps_for(algo.id)
-                sub = (xy[:n], valid[:n], truth[:n], {k: v[:n] for k, v in info.items()}, maps.parity)
+                sub = (xy[:n], valid[:n], truth[:n], {k: v[:n] for k, v in info.items()}, maps.camera)
                 if first and algo.kind != "peer":  # compile before the clock (a few frames)
                     w = min(n, s.batch_size) if algo.kind == "mvdt" else min(n, 20)
-                    run(xy[:w], valid[:w], truth[:w], {k: v[:w] for k, v in info.items()}, maps.parity, order)
+                    run(xy[:w], valid[:w], truth[:w], {k: v[:w] for k, v in info.items()}, maps.camera, order)
                 labels, dt = run(*sub, order=order)
                 m = mj.evaluate(labels, sub[2], sub[1])
                 extra = camera_cells.camera_counts(labels, sub[2], sub[1], sub[3]["kind"])
@@ -427,7 +438,7 @@ def _run_camera_block(s: Settings) -> list[dict]:
                     extra["peer_solve_ms_mean"] = float(np.mean(pr.solve_ms))
                 rec = dict(experiment=EXPERIMENT, algorithm=algo.name, mode=algo.mode, protocol="camera",
                            catalog="hipparcos", fov_deg=fov, sigma=0, phi=0, n_maps=n, seed=s.seed,
-                           camera=camera, camera_name=base.name, catalog_mag_limit=depth, detect_limit=limit,
+                           camera=camera, camera_name=cam_name, catalog_mag_limit=depth, detect_limit=limit,
                            sky_mag=s.sky_mag, scale_given=algo.kind == "baseline",
                            **{k: m[k] for k in METRIC_KEYS}, **extra,
                            detections_per_frame=float(sub[1].sum(1).mean()), time_per_map_s=dt / n,
@@ -442,7 +453,7 @@ def _run_camera_block(s: Settings) -> list[dict]:
                 done[key] = rec
                 log.info("  %-16s %-9s camera %s V<=%g limit %g n=%d: success %.1f %%, wrong %.3f %%, "
                          "%.3g ms/map",
-                         algo.name, order or algo.mode or "", base.name, depth, limit, n,
+                         algo.name, order or algo.mode or "", cam_name, depth, limit, n,
                          100 * m["map_success"], 100 * m["wrong_id_rate"], 1e3 * dt / n)
         jax.clear_caches()  # each depth's kernels hold memory mappings (see run_compare)
     return list(done.values())
@@ -490,13 +501,13 @@ def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
                 runners[algo.id] = Runner(algo, cat, mdb, protocol, fov, s.batch_size, s.seed)
             run = runners[algo.id]
             n = s.maps_for(algo.id)
-            sub = (xy[:n], valid[:n], truth[:n], {k: v[:n] for k, v in info.items()}, maps.parity)
+            sub = (xy[:n], valid[:n], truth[:n], {k: v[:n] for k, v in info.items()}, maps.camera)
             wkey = (algo.id, order)
             if wkey not in warm:  # compile (MVDT: the batch shape; baselines: the whole first cell, so
                 # that its bucket and chunk shapes are compiled; later cells add few new shapes)
                 w = min(n, s.batch_size) if algo.kind == "mvdt" else n
                 _, t_w = run(
-                    xy[:w], valid[:w], truth[:w], {k: v[:w] for k, v in info.items()}, maps.parity, order
+                    xy[:w], valid[:w], truth[:w], {k: v[:w] for k, v in info.items()}, maps.camera, order
                 )
                 warm[wkey] = (t_w, w)
             labels, dt = run(*sub, order=order)
@@ -515,7 +526,7 @@ def _run_block(s: Settings, fov: float, protocol: str) -> list[dict]:
                 }
                 extra["peer_solve_ms_mean"] = float(np.mean(pr.solve_ms))
             elif sigma == 0 and phi == 0 and s.latency_repeats > 0:
-                one = (xy[:1], valid[:1], truth[:1], {k: v[:1] for k, v in info.items()}, maps.parity)
+                one = (xy[:1], valid[:1], truth[:1], {k: v[:1] for k, v in info.items()}, maps.camera)
                 run(*one, order=order)  # compile the single-map shape
                 latency = statistics.median(run(*one, order=order)[1] for _ in range(s.latency_repeats))
             identified = (labels >= 0).any(axis=1)

@@ -6,7 +6,7 @@
 The development frames (``../shared/data/real_frames``, ORIGIN.md there): 4 ESA tetra3 TIFFs (1024 x 768,
 about 11.4 deg) and 3 openstartracker PNGs (1392 x 1040, about 6.1 deg) with astrometry.net's solutions.
 Each image goes through the library's own path -- :func:`mvdt_jax.image.extract_centroids` (sep), then
-:func:`mvdt_jax.solve.solve_frames` (improved MVDT-SI, physical parity, the catalog depth chosen from the
+:class:`mvdt_jax.Solver` (improved MVDT-SI, physical parity, the catalog depth chosen from the
 number of detections) -- and is checked against what we did not write:
 
 - **astrometry.net** (openstartracker): its ``.corr`` matches (field position -> index star RA/Dec): a
@@ -36,18 +36,19 @@ import statistics
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 import mvdt_jax as mj
 from experiments.records import _jsonable, environment
-from mvdt_jax import compile_cache
+from mvdt_jax import Camera, Frame, Solver, compile_cache
+from mvdt_jax.frames import frame_identifier
 from mvdt_jax.geometry import radec_to_unit, tangent_basis
 from mvdt_jax.image import extract_centroids, read_image, write_centroids_csv
 from mvdt_jax.io import read_centroid_table
 from mvdt_jax.metrics import wilson_interval
-from mvdt_jax.solve import Camera, Frame, Solver, solve_frames
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -115,8 +116,8 @@ def astrometry_net_check(sol, frame: Frame, cam: Camera, wcs_path, corr_path, cf
                astrometry_net_only=ours_missing,
                ours_only=int(np.sum(sol.labels >= 0)) - agree - contradict)
     if sol.wcs is not None:
-        ref_b, ref_pa = _centre_and_roll(WCS(an.header), cam.optical_centre_px)
-        our_b, our_pa = _centre_and_roll(WCS(sol.wcs), cam.optical_centre_px)
+        ref_b, ref_pa = _centre_and_roll(WCS(an.header), cam.centre)
+        our_b, our_pa = _centre_and_roll(WCS(sol.wcs), cam.centre)
         out["boresight_diff_arcsec"] = _angle_arcsec(ref_b, our_b)
         out["roll_diff_arcsec"] = abs(_wrap_deg(our_pa - ref_pa)) * 3600.0
         out["plate_scale_ratio"] = float(sol.summary["attitude"]["plate_scale_arcsec_per_px"]
@@ -187,6 +188,13 @@ def false_positives(cam: Camera, frames, depth, cfg) -> dict:
 # ------------------------------------------------------------------------------------------- one camera
 
 
+def solve_frames(frames, cam: Camera, *, catalog, mag_limit, mode, capacity=None):
+    """Frames of one camera through the library's frame pipeline (:class:`mvdt_jax.Solver`)."""
+    solver = Solver(cam, identifier=frame_identifier(cam, mode), catalog=catalog, mag_limit=mag_limit,
+                    capacity=capacity)
+    return solver.solve_many(frames)
+
+
 def _median_time(fn, repeats: int) -> float:
     times = []
     for _ in range(max(1, repeats)):
@@ -217,7 +225,7 @@ def run_camera(name, spec, data_dir: Path, cfg, out_dir: Path) -> dict:
     if len(shapes) != 1:
         raise RealFramesError(f"camera {name}: frames of different sizes {sorted(shapes)}")
     h, w = shapes.pop()
-    cam = Camera(float(spec["fov_deg"]), int(w), int(h), parity=cfg["parity"])
+    cam = Camera(width_px=int(w), height_px=int(h), fov_deg=float(spec["fov_deg"]), parity=cfg["parity"])
     kw = dict(catalog=cfg["catalog"], mag_limit=cfg["mag_limit"], mode=cfg["mode"])
     t0 = time.perf_counter()
     sols = solve_frames(frames, cam, **kw)
@@ -225,20 +233,21 @@ def run_camera(name, spec, data_dir: Path, cfg, out_dir: Path) -> dict:
     depth = sols[0].summary["mag_limit"]
     kw["mag_limit"] = depth
     batch_s = _median_time(lambda: solve_frames(frames, cam, **kw), int(cfg["repeats"]))
-    solver = Solver(cam, catalog=cfg["catalog"], mag_limit=depth, mode=cfg["mode"],
-                    capacity=max(16, 1 << (max(len(f.xy_px) for f in frames) - 1).bit_length()))
+    capacity = max(16, 1 << (max(len(f.xy_px) for f in frames) - 1).bit_length())
+    solver = Solver(cam, identifier=frame_identifier(cam, cfg["mode"]), catalog=cfg["catalog"],
+                    mag_limit=depth, capacity=capacity)
     solver.solve_many(frames[:1])  # compile
     solver_s = _median_time(lambda: [solver.solve_many([f]) for f in frames], int(cfg["repeats"]))
     solver_s /= len(frames)
 
     robust = {}
     for err in cfg["fov_errors"]:
-        c2 = Camera(cam.fov_deg * (1 + float(err)), w, h, parity=cam.parity)
+        c2 = replace(cam, fov_deg=cam.fov_deg * (1 + float(err)))
         s2 = solve_frames(frames, c2, **kw)
         robust[f"{float(err):+.0%}"] = [bool(s.summary["identified"]) and bool(np.all(
             (s.labels == o.labels) | (s.labels < 0) | (o.labels < 0))) for s, o in zip(s2, sols, strict=True)]
     for factor in cfg["wrong_fovs"]:
-        c3 = Camera(cam.fov_deg * float(factor), w, h, parity=cam.parity)
+        c3 = replace(cam, fov_deg=cam.fov_deg * float(factor))
         robust[f"wrong FOV x{float(factor):g} identified"] = [bool(s.summary["identified"]) for s in
                                                              solve_frames(frames, c3, **kw)]
     with tempfile.TemporaryDirectory() as tmp:
@@ -302,7 +311,7 @@ def write_summary(out_dir: Path, cams: list, cfg, env) -> None:
              "Regenerate: `python experiments/real_frames.py` (config `conf/real_frames.yaml`). Images from "
              "`../shared/data/real_frames` (ORIGIN.md there); stars found with `sep` "
              "(`mvdt_jax.image.extract_centroids`), identified by improved MVDT-SI with physical parity and "
-             "the catalog depth chosen from the number of detections (`mvdt_jax.solve.auto_mag_limit`), "
+             "the catalog depth chosen from the number of detections (`mvdt_jax.depth.choose_mag_limit`), "
              f"catalog {cfg['catalog']}. Machine: {env.get('device', '?')}, "
              f"jax {env.get('jax_version', '?')}, "
              f"commit {env.get('git_commit', '?')}.", "",

@@ -5,7 +5,7 @@
 
 The contest maps (``xingtu01..08``, centroids only, no magnitudes, no answer key; FOV and frame size per
 SPEC: 12 deg / 512 px for 01-06, 20 deg / 1024 px for 07-08; y grows downwards) go through the same
-code as ``python -m mvdt_jax identify`` (:func:`mvdt_jax.solve.solve_centroids`), with the parity, frame
+code as ``python -m mvdt_jax identify`` (:class:`mvdt_jax.Solver`), with the parity, frame
 and optical centre the data set declares (:mod:`mvdt_jax.contest`: a mirrored data set, SPEC "Parity").
 With no answer key, every map is checked on its own evidence:
 
@@ -201,10 +201,10 @@ def tetra3rs_solve(tdb, xy_px, width_px, attempts, hip_to_contest=None, census_c
 
     # a mirrored map goes over as it is (parity "physical": tetra3rs solves mirror images too, with
     # parity_flip set), so that the committed comparison stays the same
-    solver = mj.make_solver("tetra3rs", None, tdb.fov_deg, database=tdb, attempts=attempts)
+    peer = mj.identifier("tetra3rs", attempts=attempts)
     xy_px = np.asarray(xy_px, np.float64)
-    sol = solver.solve(mj.MapBatch(xy_px[None], np.ones((1, len(xy_px)), bool)),
-                       mj.MapCamera(parity="physical", width_px=int(width_px)))
+    sol = mj.solve(peer, tdb, xy_px[None], np.ones((1, len(xy_px)), bool),
+                   camera=mj.Camera(width_px=int(width_px)))
     fr = sol.detail.frames[0]
     ids = fr.labels
     contest_ids = ids.copy()
@@ -250,11 +250,25 @@ def tetra3rs_solve(tdb, xy_px, width_px, attempts, hip_to_contest=None, census_c
 # ----------------------------------------------------------------------------------------------- one map
 
 
+
+def _solve_map(point_ids, xy, path, fov: float, width: int, centre, lam, mode: str, cfg, overrides=None):
+    """One contest map through the frame pipeline as ``python -m mvdt_jax identify`` solves it (the data
+    set's parity, its frame and optical centre, or a fitted centre), with identifier ``overrides``."""
+    from mvdt_jax.contest import PARITY
+    from mvdt_jax.frames import frame_identifier
+
+    cam = mj.Camera(width_px=width, height_px=width, fov_deg=fov, centre_px=centre, parity=PARITY,
+                    fit_centre=bool(cfg["fit_centre"]))
+    ident = frame_identifier(cam, mode, lam)
+    if overrides:
+        ident = ident.with_options(**overrides)
+    solver = mj.Solver(cam, identifier=ident, catalog=cfg["catalog"], seed=int(cfg["seed"]))
+    return solver.solve(mj.Frame(np.asarray(point_ids), np.asarray(xy, np.float64), None, str(path)))
+
 def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
     """Identify one map in every mode, check it, and return its record (NumPy arrays under ``_arrays``)."""
     from mvdt_jax.contest import PARITY
     from mvdt_jax.io import read_centroids
-    from mvdt_jax.solve import solve_centroids
 
     point_ids, xy = read_centroids(path)
     fov, width = float(frame["fov"]), int(frame["width_px"])
@@ -276,21 +290,7 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
         times = []
         for _ in range(max(1, int(cfg["repeats"]))):
             t0 = time.perf_counter()
-            sol = solve_centroids(
-                point_ids,
-                xy,
-                fov_deg=fov,
-                catalog=cfg["catalog"],
-                width_px=width,
-                height_px=width,
-                lam=lam,
-                mode=mode,
-                parity=PARITY,
-                centre_px=centre,
-                seed=int(cfg["seed"]),
-                fit_centre=bool(cfg["fit_centre"]),
-                file=str(path),
-            )
+            sol = _solve_map(point_ids, xy, path, fov, width, centre, lam, mode, cfg)
             times.append(time.perf_counter() - t0)
         sols[mode] = sol
         s = dict(sol.summary)
@@ -331,22 +331,7 @@ def solve_map(name, path, frame, cfg, tdb=None, hip_to_contest=None) -> dict:
     # a map the improved mode rejects: re-run it with the diagnostic overrides (e.g. a looser RMS test)
     diag = cfg.get("diagnose_overrides") or {}
     if diag and "improved" in sols and not sols["improved"].summary["identified"]:
-        dsol = solve_centroids(
-            point_ids,
-            xy,
-            fov_deg=fov,
-            catalog=cfg["catalog"],
-            width_px=width,
-            height_px=width,
-            lam=lam,
-            mode="improved",
-            parity=PARITY,
-            centre_px=centre,
-            seed=int(cfg["seed"]),
-            fit_centre=bool(cfg["fit_centre"]),
-            file=str(path),
-            overrides=dict(diag),
-        )
+        dsol = _solve_map(point_ids, xy, path, fov, width, centre, lam, "improved", cfg, overrides=dict(diag))
         d = {
             "overrides": dict(diag),
             "message": dsol.summary["message"],

@@ -91,9 +91,9 @@ def _mode_cell(s):
 
 
 def _reason(rec, modes) -> str:
-    """Why the first mode did not identify the map (:func:`mvdt_jax.solve.unidentified_reason`), with
+    """Why the first mode did not identify the map (:func:`mvdt_jax.frames.unidentified_reason`), with
     this experiment's evidence: tetra3rs's view of the frame and what the references see."""
-    from mvdt_jax.solve import unidentified_reason
+    from mvdt_jax.frames import unidentified_reason
 
     s = rec["modes"][modes[0]]
     evidence = []

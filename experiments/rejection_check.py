@@ -51,16 +51,8 @@ def main(n_maps: int = 256) -> None:
         )
         truth, valid = np.asarray(maps.truth), np.asarray(maps.valid)
         for max_rms in (120.0, 254.0):
-            r = mj.identify(
-                db,
-                maps.xy,
-                maps.valid,
-                mode="improved",
-                key=0,
-                parity=maps.parity,
-                optical_centre=np.array([width / 2, width / 2], np.float32),
-                max_rms_arcsec=max_rms,
-            )
+            r = mj.solve(mj.MVDT.improved(max_rms_arcsec=max_rms), db, maps.xy, maps.valid,
+                         camera=maps.camera.told(focal=False), key=0)
             lab, ok = np.asarray(r.labels), np.asarray(r.identified)
             fov = np.degrees(2 * np.arctan(width / 2 / np.asarray(r.focal)))
             for rule, keep in (

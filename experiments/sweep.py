@@ -15,7 +15,6 @@ program with one line on stderr naming the key and the allowed values.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import statistics
@@ -35,9 +34,9 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 import mvdt_jax
 import mvdt_jax as mj
 from experiments import records
-from experiments.records import library_source  # noqa: F401  (its old home)
+from experiments.records import library_source
 from mvdt_jax import compile_cache
-from mvdt_jax.config import DATABASE_OPTIONS, RUN_FIELDS
+from mvdt_jax.identifiers import CONFIG_FIELDS, RUN_FIELDS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -328,19 +327,21 @@ def matching_bytes(s: SweepSettings, db) -> int:
     return int(db.ids.nbytes + feats + db.sum_sorted[1].nbytes + db.sum_order[1].nbytes)
 
 
-def _identify_fn(s: SweepSettings, db, parity: str):
-    """``fn(xy, valid, key) -> mvdt_jax.solvers.Solution`` for the configured algorithm (its registry
-    entry, sharing ``db``)."""
+def sweep_identifier(s: SweepSettings):
+    """The configured algorithm's identifier (MVDT-SI in the run's mode with its options, or SVST-SI);
+    ``check=False``: the maps come from the simulator, on the device."""
+    name = "svst_si" if s.algorithm_id == "svst" else f"mvdt_{s.mode}"
+    return mj.identifier(name, lam=s.lam, check=False, **s.options)
 
-    solver_id = "svst_si" if s.algorithm_id == "svst" else f"mvdt_{s.mode}"
-    options = {k: v for k, v in s.options.items() if k not in DATABASE_OPTIONS}
-    solver = mj.solvers.make_solver(solver_id, None, s.fov_deg, database=db, lam=s.lam, **options)
-    # sensor frames: the optical axis is the frame centre, known to any real camera (the paper's
-    # maps carry no such point: the centre is fitted, or not needed, there); SVST-SI as the paper's
-    centre_px = (SENSOR_WIDTH_PX / 2.0, SENSOR_WIDTH_PX / 2.0)
-    known = s.protocol == "sensor" and s.algorithm_id != "svst"
-    camera = mj.solvers.MapCamera(parity=parity, centre_px=centre_px if known else None)
-    return lambda xy, valid, key: solver.solve(mj.solvers.MapBatch(xy, valid, key=key), camera)
+
+def _identify_fn(s: SweepSettings, db, maps_camera):
+    """``fn(xy, valid, key) -> mvdt_jax.Solution`` for the configured algorithm, sharing ``db``."""
+    ident = sweep_identifier(s)
+    # MVDT-SI is not told the focal length (the paper's assumption); on sensor frames it is told the
+    # optical axis, the frame centre that any real camera knows (the paper's maps carry no such point:
+    # the centre is fitted, or not needed, there); SVST-SI as the paper's, with neither
+    camera = maps_camera.told(focal=False, centre=s.protocol == "sensor" and s.algorithm_id != "svst")
+    return lambda xy, valid, key: mj.solve(ident, db, xy, valid, camera=camera, key=key)
 
 
 def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch=None) -> dict:
@@ -360,7 +361,7 @@ def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch
     pad = n_batches * bs - s.n_maps  # padding maps have no valid point: all -1, not evaluated
     xy = jnp.pad(maps.xy, ((0, pad), (0, 0), (0, 0)))
     valid = jnp.pad(maps.valid, ((0, pad), (0, 0)))
-    fn = _identify_fn(s, db, maps.parity)
+    fn = _identify_fn(s, db, maps.camera)
 
     def call(b):
         k = jax.random.fold_in(key_refs, b)
@@ -379,7 +380,7 @@ def _evaluate_cell(s: SweepSettings, db, n_max, sigma, phi, warm: dict, on_batch
     for b in range(n_batches):
         res, dt = call(b)
         labels.append(np.asarray(res.labels))
-        certified.append(np.asarray(res.detail.window_certified))
+        certified.append(np.asarray(res.window_certified))
         times.append(dt)
         if on_batch:
             on_batch(b + 1, n_batches)
@@ -440,9 +441,8 @@ def run_sweep(cfg: DictConfig) -> list[dict]:
 
 
 def _run_cells(s: SweepSettings, todo, names, label) -> dict:
-    # MVDTConfig and RunOptions fields, plus DATABASE_OPTIONS (passed to build_database instead)
-    allowed = sorted(({f.name for f in dataclasses.fields(mj.MVDTConfig)} - {"lam"}) | set(DATABASE_OPTIONS)
-                     | set(RUN_FIELDS))
+    # MVDTConfig and RunOptions fields, and the guide database's skip_ranks (the identifier's)
+    allowed = sorted((set(CONFIG_FIELDS) - {"lam"}) | {"skip_ranks"} | set(RUN_FIELDS))
     unknown = sorted(set(s.options) - set(allowed))
     if unknown:
         raise ConfigError(f"invalid algorithm.options key(s) {', '.join(unknown)}: allowed keys are "
@@ -450,8 +450,7 @@ def _run_cells(s: SweepSettings, todo, names, label) -> dict:
     t0 = time.perf_counter()
     cat = mj.load_catalog(s.catalog, **s.catalog_options)
     try:
-        db = mj.build_database(cat, fov_deg=s.fov_deg,
-                               **{k: v for k, v in s.options.items() if k in DATABASE_OPTIONS})
+        db = sweep_identifier(s).build_database(cat, s.fov_deg)
     except ValueError as exc:  # e.g. algorithm.options.skip_ranks out of range
         raise ConfigError(f"invalid algorithm.options={s.options!r}: {exc}") from exc
     db_build_s = time.perf_counter() - t0

@@ -7,35 +7,50 @@
     res = mj.identify(db, maps.xy, maps.valid, lam=None, mode="faithful", key=key)
     res.labels  # [B, N] catalog ids, -1 = none
 
-Camera frames (physical parity, SPEC "Parity"): ``mj.extract_centroids(mj.read_image(path))`` finds the
-stars of an image; ``mj.Solver(mj.Camera(fov_deg, width_px, height_px), catalog="hipparcos")`` (or
-:func:`mvdt_jax.solve.solve_frames`) identifies frames and returns attitude and a FITS WCS.
+One way in for every identifier -- MVDT-SI (``mj.MVDT.faithful(lam)``, ``mj.MVDT.improved()``,
+``mj.SVST``), the cascade (``mj.Cascade()``), the baselines (``mj.Baseline("pyramid")``) and the peers
+(``mj.Peer("tetra3rs")``): ``mj.solve(identifier, database, xy, valid, camera=mj.Camera(...))`` -> a
+:class:`Solution` with labels, a reason code per map and, where the identifier fits one, the camera.
+``mj.identify`` is its short form for MVDT-SI.
 
-Every identifier (MVDT-SI, SVST-SI, the baselines, the peers) behind one interface:
-``mj.make_solver("pyramid", cat, fov_deg).solve(mj.MapBatch(xy, valid), mj.MapCamera(...))`` -> a
-:class:`mvdt_jax.solvers.Solution` with labels and a reason code per map (:mod:`mvdt_jax.solvers`).
+Camera frames (images or centroid lists): ``mj.extract_centroids(mj.read_image(path))`` finds the stars
+of an image; ``mj.Solver(mj.Camera(width_px=W, height_px=H, fov_deg=F)).solve(xy_px)`` identifies frames
+and returns attitude and a FITS WCS.
 """
 
-from . import reasons, solvers
+from . import reasons
+from .camera import Camera, CameraError
 from .catalog import Catalog, load_catalog
-from .config import RunOptions
+from .config import MVDTConfig, RunOptions
 from .database import GuideDatabase, build_database
 from .database_cache import load_or_build_database
-from .identify import SVST_SI, Identification, MVDTConfig, identify
+from .frames import Frame, FrameError, FrameSolution, Solver
+from .identifiers import (
+    IDENTIFIERS,
+    MVDT,
+    SVST,
+    Baseline,
+    Cascade,
+    Identifier,
+    Peer,
+    identifier,
+    identify,
+    solve,
+)
 from .metrics import Evaluation, evaluate, map_success, star_accuracy, wilson_interval, wrong_id_rate
-from .simulate import StarMaps, simulate
-from .solve import Camera, Frame, FrameSolution, Solver, solve_frames
-from .solvers import SOLVERS, MapBatch, MapCamera, Solution, make_solver
+from .result import Solution
+from .simulate import simulate
+from .star_maps import StarMaps
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
-    "Camera", "Catalog", "Centroids", "Evaluation", "Frame", "FrameSolution", "GuideDatabase",
-    "Identification", "MVDTConfig", "MapBatch", "MapCamera", "RunOptions", "SOLVERS", "SVST_SI",
-    "Solution", "Solver", "make_solver", "StarMaps", "build_database", "evaluate",
-    "extract_centroids", "identify", "load_catalog", "load_or_build_database", "map_success", "read_image",
-    "reasons", "simulate", "solve_frames", "solvers", "star_accuracy", "tan_wcs_header", "wilson_interval",
-    "write_centroids_csv", "wrong_id_rate", "ImageError",
+    "Baseline", "Camera", "CameraError", "Cascade", "Catalog", "Centroids", "Evaluation", "Frame",
+    "FrameError", "FrameSolution", "GuideDatabase", "IDENTIFIERS", "Identifier", "ImageError", "MVDT",
+    "MVDTConfig", "Peer", "RunOptions", "SVST", "Solution", "Solver", "StarMaps", "build_database",
+    "evaluate", "extract_centroids", "identifier", "identify", "load_catalog", "load_or_build_database",
+    "map_success", "read_image", "reasons", "simulate", "solve", "star_accuracy", "tan_wcs_header",
+    "wilson_interval", "write_centroids_csv", "wrong_id_rate",
 ]
 
 # image and WCS input/output pull in sep and astropy: imported on first use

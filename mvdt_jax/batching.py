@@ -1,12 +1,16 @@
-"""How a batch of maps is laid out for the kernels: the host-side preparation (:func:`prepare_batch`:
-checks, mirror flip, the camera's known parts, padding to whole chunks per device), the arrangement for
-size buckets (:func:`sort_into_chunks` / :func:`unsort_chunks`) and the split over devices
-(:func:`on_devices`). Shared by :func:`mvdt_jax.identify` and the cascade's stage 1
-(:mod:`mvdt_jax.cascade`)."""
+"""MVDT-SI over a batch of maps: the host-side preparation (:func:`prepare_batch`: checks, mirror flip,
+the camera's known parts, padding to whole chunks per device), the arrangement for size buckets
+(:func:`sort_into_chunks` / :func:`unsort_chunks`), the split over devices (:func:`on_devices`) and the
+batched kernel (:func:`identify_batch`: :func:`mvdt_jax.mvdt.identify_one` under ``vmap`` inside
+``lax.map`` chunks, compiled once per ``(B, N)`` and configuration; with size buckets each chunk runs
+the copy compiled for the smallest padding that holds its maps' valid points). Shared by the MVDT-SI
+identifier (:class:`mvdt_jax.MVDT`) and the cascade's stage 1 (:mod:`mvdt_jax.cascade`)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -15,8 +19,24 @@ import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
 from .config import MVDTConfig, RunOptions
-from .parity import MIRROR_FLIP, mark_mirrored
+from .mvdt import finish, hypotheses, identify_one, reference_draws, uses_keys
+from .parity import MIRROR_FLIP, choose_parity, mark_mirrored
 from .points import as_batch, check_points, pad_batch, trim_batch
+
+BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket,
+BUCKET_MIN_MAPS = 128  # or this many maps and a chunk per bucket (improved mode's 64-map chunks: the
+# sweep's 250-map batches on 2 devices; the chunk rule alone bucketed them only from 512 maps)
+
+SUB_CHUNK_FROM = 32  # size buckets above this padding run their hypotheses in sub-chunks
+SUB_CHUNK_AREA = 4 * 64 * 64  # of this many maps * padding^2 (hypothesis_sub_chunk)
+
+_trace_count = 0  # traces of identify_batch (tests: a same-shape batch must not recompile)
+
+
+def trace_count() -> int:
+    """How many times the batched identification kernel has been traced (compiled) so far."""
+    return _trace_count
+
 
 
 class PreparedBatch(NamedTuple):
@@ -50,12 +70,6 @@ class PreparedBatch(NamedTuple):
         if self.xy.shape[0] != self.b or self.single:
             res = trim_batch(res, self.b, self.single)
         return res
-
-
-def uses_keys(cfg: MVDTConfig, n: int) -> bool:
-    """Whether the kernels draw from the maps' PRNG keys: a random choice of ``lam < n`` references (the
-    condition of :func:`mvdt_jax.identify.reference_draws`)."""
-    return cfg.reference == "random" and cfg.lam is not None and cfg.lam < n
 
 
 def prepare_batch(xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = "physical", key=None,
@@ -164,7 +178,7 @@ def sort_into_chunks(per_point: tuple, per_map, valid, chunk: int):
 
 
 def unsort_chunks(res, perm, map_order):
-    """Chunked :class:`~mvdt_jax.identify.Identification` results ``[B // chunk, chunk, ...]`` of
+    """Chunked :class:`~mvdt_jax.Solution` results ``[B // chunk, chunk, ...]`` of
     :func:`sort_into_chunks`' arrangement back in input order, ``[B, ...]``: the chunk's point p is
     input point perm[p]; map i is input map map_order[i]."""
     b, n = perm.shape
@@ -189,3 +203,129 @@ def on_devices(fn, n_devices: int, db, *batched):
     sharded = jax.shard_map(fn, mesh=mesh, in_specs=(PartitionSpec(),) + (spec,) * len(batched),
                             out_specs=spec, check_vma=False)
     return sharded(db, *batched)
+
+
+def size_buckets(n: int, buckets: int) -> tuple:
+    """The point capacities (ascending, the last is ``n``) a batch of ``n``-point maps is cut into:
+    ``n`` halved ``buckets - 1`` times, each rounded up to a multiple of 8 (duplicates dropped), e.g.
+    ``size_buckets(56, 3) == (16, 32, 56)``. The cost of a map grows about as the square of its
+    capacity, and a compiled kernel per bucket adds about its compile time to the first call."""
+    sizes = {n}
+    for j in range(1, buckets):
+        sizes.add(min(n, max(8, 8 * -(-(n >> j) // 8))))
+    return tuple(sorted(sizes))
+
+
+def hypothesis_sub_chunk(s: int, chunk: int) -> int:
+    """Maps vectorised at once by the hypothesis kernel of a size bucket at padding ``s``: ``chunk`` up
+    to ``SUB_CHUNK_FROM`` points, then the largest power of two <= ``SUB_CHUNK_AREA / s**2`` that divides
+    ``chunk`` (at least 1). The kernel's intermediates grow as ``s**2`` per map (``2s`` hypotheses, each
+    verified against ``s`` points); once they outgrow the cache, fewer maps at once run faster. The
+    A/B measurements behind the area are in docs/ALGORITHM.md §11; labels are identical
+    (experiments/ab/labels.py).
+    """
+    if s <= SUB_CHUNK_FROM:
+        return chunk
+    m = max(1, SUB_CHUNK_AREA // (s * s))
+    return math.gcd(chunk, 1 << (m.bit_length() - 1))  # a divisor of chunk
+
+
+def map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, flux=None):
+    """Identify ``[B, N]`` maps in chunks of ``run.chunk`` (``B`` a multiple of it, or below it);
+    ``flux [B, N]`` (brightness, larger = brighter) ranks the references of ``reference="brightest"``.
+
+    Every cost of a map grows with its padded size ``N`` (``N`` references, each verified against
+    ``N`` points), so the maps are sorted by their number of valid points, each map's valid points are
+    moved to the front (order kept), and each chunk runs the kernel compiled for the smallest of
+    :func:`size_buckets` that holds all its valid points (``lax.switch``: one branch runs) to find
+    its winning hypothesis (a large bucket's chunk in sub-chunks: :func:`hypothesis_sub_chunk`); the
+    camera fit that follows runs at the full padding. Every step
+    masks invalid points and breaks ties by index, so the labels equal the unbucketed ones (the camera
+    fit's float32 sums can round differently over a shorter padding, which moves an ill-conditioned
+    fit and, in improved mode, rarely a label); points and maps are put back in input order at the
+    end. Batches with fewer than ``BUCKET_MIN_CHUNKS * buckets`` chunks per device use one kernel,
+    unless they hold ``BUCKET_MIN_MAPS`` maps and at least ``buckets`` chunks."""
+    b, n = xy.shape[:2]
+    chunk = min(run.chunk, b)
+    one = partial(identify_one, db=db, cfg=cfg)
+    hyp_one = partial(hypotheses, db=db, cfg=cfg)
+    finish_v = jax.vmap(partial(finish, db=db, cfg=cfg))
+    draws = reference_draws(xy, valid, keys, flux, cfg)
+    # each bucket's kernel costs a compile; it pays only with several chunks per bucket to run
+    n_chunks = b // chunk
+    use = n_chunks >= BUCKET_MIN_CHUNKS * run.buckets or (b >= BUCKET_MIN_MAPS and n_chunks >= run.buckets)
+    sizes = size_buckets(n, run.buckets) if use else (n,)
+    if len(sizes) == 1:
+        # every point a reference: 2 N hypotheses per map, the intermediates that outgrow the cache
+        sub = hypothesis_sub_chunk(n, chunk) if cfg.lam is None or cfg.lam >= n else chunk
+        if sub >= chunk:
+            return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
+        # a large padding: the hypotheses in sub-chunks (their intermediates in cache), as a large size
+        # bucket runs them (a small batch of big maps, e.g. the cascade's stage 2; docs/ALGORITHM.md §11)
+        def big_chunk(a):  # [chunk, ...] maps
+            hyp = jax.lax.map(lambda t: hyp_one(*t), a[:3], batch_size=sub)
+            return finish_v(a[0], a[1], a[3], hyp)
+        chunks = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]),
+                                        (xy, valid, draws, centres))
+        res = jax.lax.map(big_chunk, chunks)
+        return jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), res)
+    args, perm, map_order = sort_into_chunks((xy, valid, draws), centres, valid, chunk)
+    size_arr = jnp.array(sizes)
+    hyp_fn = jax.vmap(hyp_one)
+
+    def branch(s):  # the hypotheses at padding s; their labels padded back to n
+        sub = hypothesis_sub_chunk(s, chunk)
+
+        def run(a):
+            pts = (a[0][:, :s], a[1][:, :s], a[2][:, :s])
+            hyp = hyp_fn(*pts) if sub >= chunk else jax.lax.map(lambda t: hyp_one(*t), pts, batch_size=sub)
+            return {**hyp, "labels": jnp.pad(hyp["labels"], ((0, 0), (0, n - s)), constant_values=-1)}
+        return run
+
+    def one_chunk(a):
+        need = jnp.max(jnp.sum(a[1], axis=1))
+        hyp = jax.lax.switch(jnp.searchsorted(size_arr, need), [branch(s) for s in sizes], a)
+        # the camera fit once, at the full padding: it is the largest kernel to compile, and a copy per
+        # bucket ran faster but added its compile time to every bucket (docs/ALGORITHM.md §11)
+        return finish_v(a[0], a[1], a[3], hyp)
+
+    return unsort_chunks(jax.lax.map(one_chunk, args), perm, map_order)
+
+
+@partial(jax.jit, static_argnames=("cfg", "run", "n_devices"))
+def identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, run: RunOptions, n_devices: int = 1):
+    global _trace_count
+    _trace_count += 1
+
+    def per_device(db, xy, valid, keys, centres, flux):
+        return map_chunks(db, xy, valid, keys, centres, cfg, run, flux)
+
+    return on_devices(per_device, n_devices, db, xy, valid, keys, centres, flux)
+
+
+def identify_maps(db, xy, valid, cfg: MVDTConfig, run: RunOptions, *, parity: str = "physical", key=None,
+                  check: bool = True, optical_centre=None, focal=None, flux=None):
+    """MVDT-SI with configuration ``cfg`` on a batch (``xy [B, N, 2]`` or one map ``[N, 2]``), ``run``
+    resolved: the host preparation (:func:`prepare_batch`), :func:`identify_batch`, and the result as
+    the input was given. ``parity="auto"`` runs both parities and keeps, per map, what
+    :func:`~mvdt_jax.parity.choose_parity` keeps; an empty batch (``B`` or ``N`` 0) gets the empty
+    result of one padded map's structure."""
+    if parity == "auto":
+        both = [identify_maps(db, xy, valid, cfg, run, parity=p, key=key, check=check,
+                              optical_centre=optical_centre, focal=focal, flux=flux)
+                for p in ("physical", "mirrored")]
+        return choose_parity(*both)
+    prep = prepare_batch(xy, valid, cfg, run, parity=parity, key=key, check=check,
+                         optical_centre=optical_centre, focal=focal, flux=flux)
+    cfg, b, n = prep.cfg, prep.b, prep.n
+    if n == 0 or b == 0:  # nothing to identify: run one empty padded map for the output structure
+        res = identify_maps(db, np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), bool), cfg,
+                            replace(run, devices=1), parity=parity, check=False,
+                            flux=np.zeros((1, 1), np.float32),
+                            optical_centre=np.zeros(2, np.float32) if cfg.known_centre else None)
+        res = jax.tree_util.tree_map(lambda a: jnp.repeat(a, b, axis=0), res)
+        res = res._replace(labels=res.labels[:, :n], residual_arcsec=res.residual_arcsec[:, :n])
+        return jax.tree_util.tree_map(lambda a: a[0], res) if prep.single else res
+    res = identify_batch(db, prep.xy, prep.valid, prep.keys, prep.cameras, prep.flux, cfg,
+                         replace(run, devices=None), n_devices=prep.n_devices)
+    return prep.finish(res)

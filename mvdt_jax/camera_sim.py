@@ -1,17 +1,19 @@
-"""Camera-realistic star frames: ``simulate(db, key, n, protocol="camera", camera=..., sky=...)``.
+"""Camera-realistic star frames: ``simulate(db, key, n, protocol="camera", camera=, detector=, sky=)``.
 
-The SKY catalog (deep, e.g. Hipparcos to V <= 9) is what the camera sees; the guide database ``db`` is
-what the identifier knows. Per frame, all frames of a batch in one jit-compiled ``vmap`` (frame ``b``
-keyed by ``split(key, B)[b]``):
+The simulated instrument is a :class:`mvdt_jax.Camera` (frame size, FOV, radial distortion ``k1``) and
+a :class:`Detector` (what it records of each star); a preset (``camera="esa_tetra3"``, package data in
+``mvdt_jax/data/camera/``) names both. The SKY catalog (deep, e.g. Hipparcos to V <= 9) is what the
+camera sees; the guide database ``db`` is what the identifier knows. Per frame, all frames of a batch
+in one jit-compiled ``vmap`` (frame ``b`` keyed by ``split(key, B)[b]``):
 
 1. boresight ``b`` uniform on the sphere, roll U(0, 2 pi); camera axes X = ``ex`` (columns), Y = ``ey``
    (rows, growing downwards), Z = ``b`` with ``ex = cos(roll) e1 + sin(roll) e2``,
    ``ey = -sin(roll) e1 + cos(roll) e2`` (``e1, e2`` east / north at ``b``): a right-handed frame, a
-   physical camera image (parity ``"physical"``, SPEC "Parity"), as the ``sensor`` protocol;
-2. pinhole ``f_px = (W/2) / tan(fov_deg/2)`` about the optical axis at ``(W/2, H/2)``, then radial
-   distortion ``r_d = r (1 + k1 (r / (W/2))^2)``; a star is in the frame when its distorted position
-   lies in ``[0, W) x [0, H)``; the ``n_sky_cand`` brightest such stars (by V) are the candidates
-   (more in the frame raises);
+   physical camera image (parity ``"physical"``, docs/ALGORITHM.md §3.1), as the ``sensor`` protocol;
+2. pinhole ``f_px = (W/2) / tan(fov_deg/2)`` about the optical axis at ``(W/2, H/2)`` (continuous
+   coordinates from the frame's top-left corner), then radial distortion ``r_d = r (1 + k1 (r / (W/2))^2)``;
+   a star is in the frame when its distorted position lies in ``[0, W) x [0, H)``; the ``n_sky_cand``
+   brightest such stars (by V) are the candidates (more in the frame raises);
 3. instrumental magnitude ``m = V + colour_coeff ((B-V) - 0.6) + N(0, mag_noise^2)`` (B-V = 0.6 where
    the sky has none), detected with probability ``1 / (1 + exp((m - detect_mag50) / detect_width_mag))``;
 4. detected stars closer than ``merge_px`` (true positions) merge transitively (connected components,
@@ -36,44 +38,40 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
+from importlib import resources
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .camera import Camera, CameraError
 from .catalog import Catalog
 from .database import GuideDatabase, field_lists
 from .database_cache import catalog_digest
 from .geometry import sky_cell_jnp, tangent_basis
-from .simulate import StarMaps, _as_key, _check_count
+from .star_maps import StarMaps, as_key, check_count
 
-CAMERA_DIR = Path(__file__).resolve().parents[1] / "conf" / "camera"
 REFERENCE_BV = 0.6  # the colour at which the instrumental magnitude equals V (and for stars without B-V)
 FALSE_TAIL = 1e-12  # the false-detection slots hold a Poisson draw except with this probability
 MERGE_WINDOW_MIN = 24  # x-sorted neighbours each detection is compared with (at least)
 _SLOT_ROUND = 8  # false-detection slots and merge windows are rounded up to this: fewer distinct compiles
 KIND_PAD, KIND_GUIDE, KIND_SKY, KIND_FALSE, KIND_BLEND = 0, 1, 2, 3, 4
 _CHUNK_MAPS = 256  # frames vmapped at once (lax.map over chunks bounds memory on big batches)
+SIM_CAMERA_FIELDS = ("width_px", "height_px", "fov_deg", "k1")  # what the simulator models of the camera
 
 
 @dataclass(frozen=True)
-class CameraModel:
-    """A star camera as the ``camera`` protocol simulates it (module docstring: what each field does).
+class Detector:
+    """What the simulated camera records of each star (module docstring: what each field does).
 
-    Geometry: ``width_px x height_px`` pixels, ``fov_deg`` the pinhole's horizontal field, ``k1`` radial
-    distortion (radius in units of the half-width). Detection: ``detect_mag50`` (magnitude detected half
-    the time), ``detect_width_mag`` (logistic width; 0 = a sharp cut), ``mag_noise`` (Gaussian sigma of
-    the instrumental magnitude), ``colour_coeff`` (mag per mag of B-V - 0.6). Centroids:
-    ``centroid_noise_px`` at ``centroid_ref_mag``, growing 10^(0.2 dm), clipped to
-    ``[centroid_noise_min_px, centroid_noise_max_px]``. ``false_rate``: mean false detections per frame;
-    ``merge_px``: merge distance; ``max_detections``: brightest detections kept. ``validate()`` raises
-    :class:`ValueError` (one line) on an impossible camera; construction calls it.
-    """
+    Detection: ``detect_mag50`` (magnitude detected half the time), ``detect_width_mag`` (logistic
+    width; 0 = a sharp cut), ``mag_noise`` (Gaussian sigma of the instrumental magnitude),
+    ``colour_coeff`` (mag per mag of B-V - 0.6). Centroids: ``centroid_noise_px`` at
+    ``centroid_ref_mag``, growing 10^(0.2 dm), clipped to ``[centroid_noise_min_px,
+    centroid_noise_max_px]``. ``false_rate``: mean false detections per frame; ``merge_px``: merge
+    distance; ``max_detections``: brightest detections kept. Construction validates (one-line
+    :class:`ValueError`)."""
 
-    width_px: int = 1024
-    height_px: int = 1024
-    fov_deg: float = 12.0
     detect_mag50: float = 6.5
     detect_width_mag: float = 0.25
     mag_noise: float = 0.1
@@ -82,108 +80,148 @@ class CameraModel:
     centroid_ref_mag: float = 5.0
     centroid_noise_min_px: float = 0.02
     centroid_noise_max_px: float = 1.0
-    k1: float = 0.0
     false_rate: float = 1.0
     merge_px: float = 2.0
     max_detections: int = 64
-    name: str = "custom"
 
     def __post_init__(self):
         self.validate()
 
-    def validate(self) -> CameraModel:
-        """Raise ``ValueError`` (one line) for an impossible camera; return ``self``."""
-        for f in ("width_px", "height_px", "max_detections"):
-            v = getattr(self, f)
-            if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
-                raise ValueError(f"camera {self.name!r}: {f} must be a positive integer, got {v!r}")
+    def validate(self) -> Detector:
+        v = self.max_detections
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+            raise ValueError(f"max_detections must be a positive integer, got {v!r}")
         for f in (f.name for f in dataclasses.fields(self) if f.type == "float"):
             v = getattr(self, f)
             if isinstance(v, bool) or not isinstance(v, int | float | np.number) or not np.isfinite(v):
-                raise ValueError(f"camera {self.name!r}: {f} must be a finite number, got {v!r}")
-        if not 0.0 < self.fov_deg < 90.0:
-            raise ValueError(f"camera {self.name!r}: fov_deg must lie in (0, 90), got {self.fov_deg!r}")
+                raise ValueError(f"{f} must be a finite number, got {v!r}")
         for f in ("detect_width_mag", "mag_noise", "centroid_noise_px", "centroid_noise_min_px",
                   "false_rate", "merge_px"):
             if getattr(self, f) < 0:
-                raise ValueError(f"camera {self.name!r}: {f} must be >= 0, got {getattr(self, f)!r}")
+                raise ValueError(f"{f} must be >= 0, got {getattr(self, f)!r}")
         if self.centroid_noise_max_px < self.centroid_noise_min_px:
-            raise ValueError(f"camera {self.name!r}: centroid_noise_max_px={self.centroid_noise_max_px!r} "
-                             f"is below centroid_noise_min_px={self.centroid_noise_min_px!r}")
+            raise ValueError(f"centroid_noise_max_px={self.centroid_noise_max_px!r} is below "
+                             f"centroid_noise_min_px={self.centroid_noise_min_px!r}")
         if self.false_rate > 1e3:
-            raise ValueError(f"camera {self.name!r}: false_rate must be <= 1000 per frame, "
-                             f"got {self.false_rate!r}")
-        if self.k1 <= self.k1_fold_limit:
-            raise ValueError(f"camera {self.name!r}: k1={self.k1!r} folds the projection inside the frame "
-                             f"(needs k1 > {self.k1_fold_limit:.4g})")
+            raise ValueError(f"false_rate must be <= 1000 per frame, got {self.false_rate!r}")
         return self
 
-    @property
-    def f_px(self) -> float:
-        """Pinhole focal length in pixels, ``(W/2) / tan(fov_deg/2)``."""
-        return (self.width_px / 2.0) / float(np.tan(np.deg2rad(self.fov_deg) / 2.0))
 
-    @property
-    def corner_radius(self) -> float:
-        """Distance of the frame's corners from the optical axis, in half-widths."""
-        return float(np.hypot(1.0, self.height_px / self.width_px))
+DETECTOR_FIELDS = tuple(f.name for f in dataclasses.fields(Detector))
+GENERIC_CAMERA = Camera(width_px=1024, height_px=1024, fov_deg=12.0)  # with Detector(): preset "generic"
 
-    @property
-    def k1_fold_limit(self) -> float:
-        """The most negative k1 whose projection stays monotonic out to the corners: ``r (1 + k1 r^2)``
-        peaks at ``r* = 1 / sqrt(-3 k1)`` with value ``2 r* / 3``, which must lie beyond the corner."""
-        return -4.0 / (27.0 * self.corner_radius**2)
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+def corner_radius(cam: Camera) -> float:
+    """Distance of the frame's corners from the optical axis, in half-widths."""
+    return float(np.hypot(1.0, cam.height / cam.width_px))
 
-    @classmethod
-    def from_dict(cls, d: Mapping) -> CameraModel:
-        """A camera from a mapping (a dict, an OmegaConf node, a parsed preset); missing fields keep
-        their defaults, unknown ones raise ``ValueError``."""
-        if not isinstance(d, Mapping):
-            raise ValueError(f"a camera must be a mapping of fields, got {type(d).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown camera field(s) {', '.join(map(str, unknown))}; "
-                             f"allowed: {', '.join(sorted(known))}")
-        return cls(**{str(k): d[k] for k in d})
+
+def k1_fold_limit(cam: Camera) -> float:
+    """The most negative k1 whose projection stays monotonic out to the corners: ``r (1 + k1 r^2)``
+    peaks at ``r* = 1 / sqrt(-3 k1)`` with value ``2 r* / 3``, which must lie beyond the corner."""
+    return -4.0 / (27.0 * corner_radius(cam) ** 2)
+
+
+def check_simulated_camera(cam: Camera) -> Camera:
+    """``cam`` if the simulator can take frames with it (a frame size, a FOV, the optical axis at the
+    frame centre, ``k1`` only and not folding), else a one-line :class:`ValueError`."""
+    if not isinstance(cam, Camera):
+        raise ValueError(f"a simulated camera must be a mvdt_jax.Camera, got {type(cam).__name__}")
+    if cam.width_px is None or cam.height_px is None or cam.fov_deg is None:
+        raise ValueError("a simulated camera needs width_px, height_px and fov_deg")
+    if cam.centre_px is not None or cam.fit_centre or cam.parity != "physical":
+        raise ValueError("the simulator puts the optical axis at the frame centre (W/2, H/2) and takes "
+                         "physical frames: leave centre_px, fit_centre and parity at their defaults")
+    if cam.k2 != 0.0:
+        raise ValueError("the simulator models radial distortion by k1 only (k2 must be 0)")
+    if cam.k1 <= k1_fold_limit(cam):
+        raise ValueError(f"k1={cam.k1!r} folds the projection inside the frame (needs k1 > "
+                         f"{k1_fold_limit(cam):.4g})")
+    return cam
+
+
+def split_camera_fields(d: Mapping) -> tuple[Camera, Detector, str]:
+    """A flat mapping of camera and detector fields (a preset file, a Hydra camera config, a record's
+    ``camera``) as ``(Camera, Detector, name)``; missing fields keep their defaults (the generic
+    camera's), unknown ones raise a one-line ``ValueError``."""
+    if not isinstance(d, Mapping):
+        raise ValueError(f"a camera must be a mapping of fields, got {type(d).__name__}")
+    d = {str(k): v for k, v in d.items()}
+    name = str(d.pop("name", "custom"))
+    known = set(SIM_CAMERA_FIELDS) | set(DETECTOR_FIELDS)
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise ValueError(f"camera {name!r}: unknown field(s) {', '.join(unknown)}; allowed: "
+                         f"{', '.join(sorted(known | {'name'}))}")
+    try:
+        cam = dataclasses.replace(GENERIC_CAMERA, **{k: d[k] for k in SIM_CAMERA_FIELDS if k in d})
+        det = Detector(**{k: d[k] for k in DETECTOR_FIELDS if k in d})
+        check_simulated_camera(cam)
+    except (CameraError, ValueError, TypeError) as exc:
+        raise ValueError(f"camera {name!r}: {exc}") from None
+    return cam, det, name
+
+
+def camera_fields(camera: Camera, detector: Detector, name: str = "custom") -> dict:
+    """The flat mapping :func:`split_camera_fields` reads: the simulated camera's fields, the
+    detector's and the name (what records store and hash)."""
+    return {"name": name, **{k: getattr(camera, k) for k in SIM_CAMERA_FIELDS},
+            **dataclasses.asdict(detector)}
 
 
 def camera_presets() -> tuple[str, ...]:
-    """Names of the presets in ``conf/camera/``."""
-    return tuple(sorted(p.stem for p in CAMERA_DIR.glob("*.yaml")))
+    """Names of the camera presets (package data ``mvdt_jax/data/camera/*.yaml``)."""
+    folder = resources.files("mvdt_jax.data").joinpath("camera")
+    return tuple(sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml")))
 
 
-def load_camera_preset(name: str) -> CameraModel:
-    """``conf/camera/<name>.yaml`` (or a path to a YAML file) as a :class:`CameraModel`."""
+def load_camera_preset(name: str) -> tuple[Camera, Detector, str]:
+    """A preset (a name of :func:`camera_presets`, or a path to a YAML file of the same fields) as
+    ``(Camera, Detector, name)``."""
     import yaml
 
-    path = Path(name) if str(name).endswith((".yaml", ".yml")) else CAMERA_DIR / f"{name}.yaml"
-    if not path.is_file():
-        raise ValueError(f"no camera preset {name!r}; presets: {', '.join(camera_presets())}")
-    d = yaml.safe_load(path.read_text()) or {}
-    return CameraModel.from_dict({"name": path.stem} | dict(d))
+    if str(name).endswith((".yaml", ".yml")):
+        from pathlib import Path
+
+        path = Path(name)
+        if not path.is_file():
+            raise ValueError(f"no camera file {name!r}")
+        text, stem = path.read_text(), path.stem
+    else:
+        if name not in camera_presets():
+            raise ValueError(f"no camera preset {name!r}; presets: {', '.join(camera_presets())}")
+        text, stem = resources.files("mvdt_jax.data").joinpath("camera", f"{name}.yaml").read_text(), name
+    d = yaml.safe_load(text) or {}
+    return split_camera_fields({"name": stem} | dict(d))
 
 
-def _as_camera(camera) -> CameraModel:
-    if isinstance(camera, CameraModel):
-        return camera.validate()
+def simulated_instrument(camera, detector=None) -> tuple[Camera, Detector, str]:
+    """What ``simulate(..., camera=, detector=)`` was given, as ``(Camera, Detector, name)``: a preset
+    name (its detector unless ``detector`` is given), a flat mapping of fields, or a
+    :class:`~mvdt_jax.Camera` (with ``detector`` or the default :class:`Detector`)."""
     if isinstance(camera, str):
-        return load_camera_preset(camera)
-    if isinstance(camera, Mapping):
-        return CameraModel.from_dict(camera)
-    raise ValueError("protocol='camera' needs camera=CameraModel(...), a preset name or a mapping")
+        cam, det, name = load_camera_preset(camera)
+    elif isinstance(camera, Mapping):
+        cam, det, name = split_camera_fields(camera)
+    elif isinstance(camera, Camera):
+        cam, det, name = check_simulated_camera(camera), Detector(), "custom"
+    else:
+        raise ValueError("protocol='camera' needs camera=mvdt_jax.Camera(...), a preset name or a mapping")
+    if detector is not None:
+        if not isinstance(detector, Detector):
+            raise ValueError(f"detector must be a mvdt_jax.camera_sim.Detector, got "
+                             f"{type(detector).__name__}")
+        det = detector
+    return cam, det, name
 
 
 # ------------------------------------------------------------------------------------------- host side
 _SKY_CACHE: dict = {}
 
 
-def _undistorted_corner_tan(cam: CameraModel) -> float:
+def _undistorted_corner_tan(cam: Camera) -> float:
     """tan of the largest angle from the axis that the frame's corners see (undistorted radius)."""
-    rc = cam.corner_radius
+    rc = corner_radius(cam)
     r = rc
     if cam.k1 < 0:  # barrel: the corner sees further out; bisect r (1 + k1 r^2) = rc below the fold
         lo, hi = rc, 1.0 / np.sqrt(-3.0 * cam.k1)
@@ -194,7 +232,7 @@ def _undistorted_corner_tan(cam: CameraModel) -> float:
     return r * float(np.tan(np.deg2rad(cam.fov_deg) / 2.0))
 
 
-def _prepare_sky(sky: Catalog, db: GuideDatabase, cam: CameraModel) -> dict:
+def _prepare_sky(sky: Catalog, db: GuideDatabase, cam: Camera) -> dict:
     """Device arrays of the sky (``[S]``/``[S, 3]`` float32, guide id or -1 per star) and its cube-map
     field lists (every sky star a frame with its boresight in a cell can hold); cached by content."""
     guide_ids = np.asarray(db.ids, dtype=np.int64)
@@ -230,14 +268,14 @@ def _prepare_sky(sky: Catalog, db: GuideDatabase, cam: CameraModel) -> dict:
     return prep
 
 
-def _params(cam: CameraModel) -> dict:
-    """The camera as traced float32 scalars: changing a value does not recompile."""
+def _params(cam: Camera, det: Detector) -> dict:
+    """The camera and detector as traced float32 scalars: changing a value does not recompile."""
     fold = 1.0 / np.sqrt(-3.0 * cam.k1) if cam.k1 < 0 else 1e18
-    vals = dict(w=cam.width_px, h=cam.height_px, f=cam.f_px, mag50=cam.detect_mag50,
-                width=cam.detect_width_mag, mag_noise=cam.mag_noise, cc=cam.colour_coeff,
-                c0=cam.centroid_noise_px, c_ref=cam.centroid_ref_mag, c_min=cam.centroid_noise_min_px,
-                c_max=cam.centroid_noise_max_px, k1=cam.k1, false_rate=cam.false_rate,
-                merge=cam.merge_px, rho_fold=fold)
+    vals = dict(w=cam.width_px, h=cam.height_px, f=cam.focal, mag50=det.detect_mag50,
+                width=det.detect_width_mag, mag_noise=det.mag_noise, cc=det.colour_coeff,
+                c0=det.centroid_noise_px, c_ref=det.centroid_ref_mag, c_min=det.centroid_noise_min_px,
+                c_max=det.centroid_noise_max_px, k1=cam.k1, false_rate=det.false_rate,
+                merge=det.merge_px, rho_fold=fold)
     return {k: jnp.float32(v) for k, v in vals.items()}
 
 
@@ -406,62 +444,65 @@ def _camera_batch(keys, prm, sky, *, cells, n_cand, n_false_slots, n_keep, n_max
     return jax.lax.map(fn, keys, batch_size=chunk)
 
 
-def simulate_camera(db: GuideDatabase, key, n_maps: int, *, camera, sky: Catalog, n_max: int | None = None,
-                    n_sky_cand: int | None = None) -> StarMaps:
+def simulate_camera(db: GuideDatabase, key, n_maps: int, *, camera, sky: Catalog, detector=None,
+                    n_max: int | None = None, n_sky_cand: int | None = None) -> StarMaps:
     """``n_maps`` camera frames (module docstring) of ``sky`` labelled with ``db``'s guide ids.
 
     Args:
         db: guide database (its ``ids`` are the truth; its ``unit_vectors`` check that a shared id
             names the same star in both catalogs).
         key: ``jax.random`` key or int seed; frame ``b`` uses ``split(key, n_maps)[b]``.
-        camera: :class:`CameraModel`, a preset name (``conf/camera/``) or a mapping of its fields.
+        camera: a :class:`~mvdt_jax.Camera` (frame size, FOV, ``k1``), a preset name
+            (:func:`camera_presets`) or a flat mapping of camera and detector fields.
+        detector: the :class:`Detector` (default: the preset's, or ``Detector()`` for a Camera).
         sky: the catalog the camera sees (unit vectors, V, optional ``colour_bv``).
-        n_max: point capacity (default ``camera.max_detections``, which never overflows).
+        n_max: point capacity (default ``detector.max_detections``, which never overflows).
         n_sky_cand: candidate sky stars per frame (default: the most any frame can hold, from the sky's
             field lists; a smaller value is faster and raises when a frame holds more).
     Returns:
-        :class:`~mvdt_jax.simulate.StarMaps`: ``xy [B, N, 2]`` px (x right, y down, frame
-        ``[0, W) x [0, H)``, optical axis ``(W/2, H/2)``), ``valid [B, N]``, ``truth [B, N]`` guide ids,
-        parity ``"physical"``; ``info``: ``kind [B, N] int8``, ``mag_inst [B, N]``, ``flux [B, N]``
-        (``10^(-0.4 mag_inst)``; 0 on padding), ``boresight [B, 3]``, ``roll_rad [B]``, ``f_px [B]``,
-        ``n_in_frame [B]`` (sky stars in the frame), ``n_detected [B]`` (real detections after merging,
-        before the brightest are kept), ``n_false [B]`` (false detections drawn).
+        :class:`~mvdt_jax.StarMaps`: ``xy [B, N, 2]`` px (x right, y down, frame ``[0, W) x [0, H)``),
+        ``valid [B, N]``, ``truth [B, N]`` guide ids; ``camera``: the camera with its optical axis at
+        ``(W/2, H/2)`` said explicitly; ``info``: ``kind [B, N] int8``, ``mag_inst [B, N]``, ``flux
+        [B, N]`` (``10^(-0.4 mag_inst)``; 0 on padding), ``boresight [B, 3]``, ``roll_rad [B]``,
+        ``f_px [B]``, ``n_in_frame [B]`` (sky stars in the frame), ``n_detected [B]`` (real detections
+        after merging, before the brightest are kept), ``n_false [B]`` (false detections drawn),
+        ``camera_name``.
     """
-    cam = _as_camera(camera)
+    cam, det, name = simulated_instrument(camera, detector)
     if not isinstance(sky, Catalog):
         raise ValueError("protocol='camera' needs sky=Catalog (the stars the camera sees, e.g. Hipparcos "
                          "to V <= 9)")
-    if cam.detect_mag50 < float(np.min(sky.magnitudes)):
-        raise ValueError(f"camera {cam.name!r}: detect_mag50={cam.detect_mag50} is brighter than every star "
+    if det.detect_mag50 < float(np.min(sky.magnitudes)):
+        raise ValueError(f"camera {name!r}: detect_mag50={det.detect_mag50} is brighter than every star "
                          f"of the sky catalog (brightest V={float(np.min(sky.magnitudes)):.2f})")
-    if float(np.max(sky.magnitudes)) < cam.detect_mag50 + 2.0 * cam.detect_width_mag:
+    if float(np.max(sky.magnitudes)) < det.detect_mag50 + 2.0 * det.detect_width_mag:
         warnings.warn(f"the sky catalog {sky.name!r} ends at V={float(np.max(sky.magnitudes)):.2f}, brighter "
                       f"than detect_mag50 + 2 widths: frames miss the faint detections", stacklevel=3)
-    n_maps = _check_count("n_maps", n_maps)
+    n_maps = check_count("n_maps", n_maps)
     if n_maps == 0:
         raise ValueError("n_maps must be >= 1")
-    n_max = cam.max_detections if n_max is None else _check_count("n_max", n_max)
+    n_max = det.max_detections if n_max is None else check_count("n_max", n_max)
     if n_max < 1:
         raise ValueError("n_max must be >= 1")
     prep = _prepare_sky(sky, db, cam)
     width = int(prep["field_index"].shape[1])
-    n_cand = width if n_sky_cand is None else _check_count("n_sky_cand", n_sky_cand)
+    n_cand = width if n_sky_cand is None else check_count("n_sky_cand", n_sky_cand)
     if not 1 <= n_cand <= width:
         raise ValueError(f"n_sky_cand must lie in 1..{width} (the most sky stars a frame can hold), "
                          f"got {n_cand}")
     from scipy.stats import poisson
 
-    n_false = int(poisson.isf(FALSE_TAIL, cam.false_rate)) + 1 if cam.false_rate > 0 else 1
+    n_false = int(poisson.isf(FALSE_TAIL, det.false_rate)) + 1 if det.false_rate > 0 else 1
     n_false_slots = -(-n_false // _SLOT_ROUND) * _SLOT_ROUND
     # an upper bound on the detections in an x-strip of width merge_px, with a Poisson tail margin
-    lam = n_cand * min(1.0, cam.merge_px / cam.width_px)
+    lam = n_cand * min(1.0, det.merge_px / cam.width_px)
     window = max(MERGE_WINDOW_MIN, int(np.ceil((lam + 10.0 * np.sqrt(lam) + 8) / _SLOT_ROUND)) * _SLOT_ROUND)
     window = min(max(n_cand - 1, 1), window)
-    n_keep = min(cam.max_detections, n_cand + n_false_slots)
+    n_keep = min(det.max_detections, n_cand + n_false_slots)
     sky_arrays = {k: v for k, v in prep.items() if k != "cells"}
-    keys = jax.random.split(_as_key(key), n_maps)
+    keys = jax.random.split(as_key(key), n_maps)
     xy, valid, truth, kind, mag, flux, overflow, info = _camera_batch(
-        keys, _params(cam), sky_arrays, cells=prep["cells"], n_cand=n_cand, n_false_slots=n_false_slots,
+        keys, _params(cam, det), sky_arrays, cells=prep["cells"], n_cand=n_cand, n_false_slots=n_false_slots,
         n_keep=n_keep, n_max=n_max, window=window, chunk=min(n_maps, _CHUNK_MAPS))
     overflow = np.asarray(overflow)
     if overflow.any():
@@ -472,5 +513,6 @@ def simulate_camera(db: GuideDatabase, key, n_maps: int, *, camera, sky: Catalog
         hit = "; ".join(f"{int(np.sum(overflow & (1 << i) > 0))} with {w}" for i, w in enumerate(what)
                         if np.any(overflow & (1 << i)))
         raise ValueError(f"{int(np.sum(overflow > 0))} of {n_maps} camera frames overflow a capacity: {hit}")
-    info = dict(info, kind=kind, mag_inst=mag, flux=flux)
-    return StarMaps(xy=xy, valid=valid, truth=truth, parity="physical", info=info)
+    info = dict(info, kind=kind, mag_inst=mag, flux=flux, camera_name=name)
+    frame_camera = dataclasses.replace(cam, centre_px=(cam.width_px / 2.0, cam.height_px / 2.0))
+    return StarMaps(xy=xy, valid=valid, truth=truth, camera=frame_camera, info=info)

@@ -1,5 +1,5 @@
-"""A two-stage cascade for improved mode (issue 14): verify few hypotheses first, the full λ=N path only
-where that did not decide the map.
+"""A two-stage cascade for improved mode: verify few hypotheses first, the full λ=N path only where that
+did not decide the map (the identifier :class:`mvdt_jax.Cascade`).
 
 Improved mode with ``lam=None`` makes every point a reference (``2 N`` views, each with its window and
 skip candidates) and verifies the ``verify_top`` hypotheses with the smallest feature distance. Most
@@ -24,8 +24,8 @@ maps are decided by the hypotheses of the few references nearest the frame centr
    size is a power of two (at least ``min_bucket``: few shapes compile, no per-map Python), run through
    full ``lam=None`` improved mode; the results are scattered back in input order.
 
-The result is an :class:`~mvdt_jax.identify.Identification` exactly as :func:`mvdt_jax.identify` returns
-it; :func:`identify_cascade_stats` also says which stage decided each map.
+The result is a :class:`~mvdt_jax.Solution` exactly as improved mode's :class:`~mvdt_jax.MVDT` returns it,
+with :class:`CascadeStats` (which stage decided each map) as its ``detail``.
 """
 
 from __future__ import annotations
@@ -39,12 +39,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .attitude import ARCSEC_PER_RAD, Attitude
-from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks
-from .config import REFERENCE_RULES, MVDTConfig, RunOptions, make_config, split_options
-from .identify import Identification, _finish_one, _fit, _hypotheses, identify, reference_draws, relabel_near
-from .parity import MIRROR_FLIP, choose_parity, mark_mirrored, resolve_parity
+from .batching import identify_maps, on_devices, prepare_batch, sort_into_chunks, unsort_chunks
+from .config import REFERENCE_RULES, MVDTConfig, RunOptions, make_config
+from .mvdt import finish, fit_camera, hypotheses, reference_draws, relabel_near
+from .parity import MIRROR_FLIP, choose_parity, mark_mirrored
 from .points import as_batch, check_points, trim_batch
+from .result import Solution, attitude_of
 
 
 @dataclass(frozen=True)
@@ -70,7 +70,7 @@ class CascadeConfig:
     stage1_refine_rounds: stage 1's fit + relabel rounds. Full improved mode runs ``refine_rounds`` (2):
     when stage 1 runs one round and its labels pass the fixed-point test, a second round would relabel
     with the same camera to the same labels, so one round gives the two-round result at less cost;
-    stage1_chunk: stage 1's chunk width (``None``: improved mode's, or what ``**overrides`` gave);
+    stage1_chunk: stage 1's chunk width (``None``: the improved identifier's run options');
     stage1_buckets: the paddings stage 1 runs at (:func:`stage1_sizes`: this many steps up to the batch's
     padding). Each chunk of similar-sized maps runs the whole stage (hypotheses, fits, relabel,
     certification) at the smallest that holds it; each is one more branch to compile (the choice of 4:
@@ -83,15 +83,14 @@ class CascadeConfig:
     full path's (the fixed-point test relabels with it) and its camera the full path's to rounding
     (about 1e-6 in rotation and focal length; tests/test_cascade.py), not bit for bit;
     fast_stage2: with a known optical centre, stage 2 (full λ=N improved mode) fits its cameras with the
-    same fast fit (``MVDTConfig.fast_first_fit`` and ``fast_refine_fit``). :func:`mvdt_jax.identify`
-    keeps the default fit, so an undecided map's camera is the un-cascaded path's to float32 rounding
-    and its labels are too except where that rounding moves a point across the relabel radius (the
-    bench counts such maps: ``results/tables/cascade.md``); ``False``: stage 2 is ``identify`` bit for
-    bit;
+    same fast fit (``MVDTConfig.fast_first_fit`` and ``fast_refine_fit``). Improved mode itself keeps
+    the default fit, so an undecided map's camera is the un-cascaded path's to float32 rounding and its
+    labels are too except where that rounding moves a point across the relabel radius (the bench counts
+    such maps: ``results/tables/cascade.md``); ``False``: stage 2 is improved mode bit for bit;
     min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it);
-    stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: improved mode's 2, or what
-    ``**overrides`` gave). The undecided maps are mostly the small ones, so they gain from a finer ladder
-    than the whole batch does (docs/CASCADE.md).
+    stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: the improved identifier's run
+    options'; they win where they set ``buckets``). The undecided maps are mostly the small ones, so they
+    gain from a finer ladder than the whole batch does (docs/CASCADE.md).
     """
 
     stage1_lam: int = 4
@@ -170,10 +169,10 @@ def stage2_bucket(m: int, min_bucket: int, b: int) -> int:
 CERTIFY_CHUNK = 64  # maps per vectorised step of the certification (its [N, F] distances stay in cache)
 
 
-def _certified_one(pts, valid, focal0, res: Identification, lab, camera_of, db, cfg, cc: CascadeConfig):
+def _certified_one(pts, valid, focal0, res: Solution, lab, camera_of, db, cfg, cc: CascadeConfig):
     """Whether one map's stage-1 result is finished (:class:`CascadeConfig`'s tests), in the frame the
     kernel solved: ``pts [N, 2]``, ``valid [N]``, ``focal0`` the expected focal length (0 unknown),
-    ``res`` its :class:`Identification` fields, ``lab [N]`` its labels as guide indices (-1 none) and
+    ``res`` its :class:`Solution` fields, ``lab [N]`` its labels as guide indices (-1 none) and
     ``camera_of()`` the camera to relabel with (called only when a test needs it)."""
     n_lab = jnp.sum(lab >= 0)
     n_valid = jnp.sum(valid)
@@ -191,10 +190,10 @@ def _certified_one(pts, valid, focal0, res: Identification, lab, camera_of, db, 
 
 
 @partial(jax.jit, static_argnames=("cc", "cfg", "n_devices", "chunk"))
-def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: CascadeConfig, cfg,
+def _certify(db, xy, valid, centres, focal, lut, res: Solution, cc: CascadeConfig, cfg,
              n_devices: int = 1, chunk: int = CERTIFY_CHUNK):
     """The certification mask ``[B] bool`` of a stage-1 result (see :func:`certify`); ``B`` a multiple
-    of ``n_devices * chunk`` (the batch is split over the devices as :func:`identify` splits it)."""
+    of ``n_devices * chunk`` (the batch is split over the devices as MVDT-SI splits it)."""
 
     def run(tables, xy, valid, centres, focal, res):
         db, lut = tables  # replicated on every device
@@ -206,7 +205,7 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
             lab = jnp.where(r.labels >= 0, lut[jnp.maximum(r.labels, 0)], -1)  # catalog ids -> guide indices
 
             def camera_of():
-                return _fit(pts, lab, centre * flip, db, cfg) if cc.refit else _attitude_of(r)
+                return fit_camera(pts, lab, centre * flip, db, cfg) if cc.refit else attitude_of(r, flip)
             return _certified_one(pts, valid, focal0, r, lab, camera_of, db, cfg, cc)
 
         return jax.lax.map(one, (xy, valid, centres, focal, res), batch_size=chunk)
@@ -215,20 +214,20 @@ def _certify(db, xy, valid, centres, focal, lut, res: Identification, cc: Cascad
 
 
 def _stage1_one(xy, valid, draws, camera, db, cfg, cc: CascadeConfig):
-    """Stage 1 of one map in the kernel's frame: its :class:`Identification` and whether it is certified
+    """Stage 1 of one map in the kernel's frame: its :class:`Solution` and whether it is certified
     (the camera of the certification is the fit stage 1 ends with, or a refit with ``cc.refit``)."""
-    res, lab, att = _finish_one(xy, valid, camera, _hypotheses(xy, valid, draws, db, cfg), db, cfg,
-                                with_camera=True)
+    hyp = hypotheses(xy, valid, draws, db, cfg)
+    res, lab, att = finish(xy, valid, camera, hyp, db, cfg, with_camera=True)
 
     def camera_of():
-        return _fit(xy, lab, camera[:2], db, cfg) if cc.refit else att
+        return fit_camera(xy, lab, camera[:2], db, cfg) if cc.refit else att
     return res, _certified_one(xy, valid, camera[2], res, lab, camera_of, db, cfg, cc)
 
 
 @partial(jax.jit, static_argnames=("cfg", "cc", "sizes", "chunk", "n_devices", "squeeze"))
 def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, sizes: tuple, chunk: int,
                   n_devices: int = 1, squeeze: bool = False):
-    """Stage 1 and its certification in one kernel: (:class:`Identification` ``[B, ...]``, certified
+    """Stage 1 and its certification in one kernel: (:class:`Solution` ``[B, ...]``, certified
     ``[B] bool``). ``B`` is a multiple of ``n_devices * chunk`` (or one chunk per device); ``sizes``:
     :func:`stage1_sizes` of the padding ``N`` (ascending, the last ``N``). Per device the
     maps are sorted by size and each chunk of ``chunk`` maps runs, at the smallest padding of ``sizes``
@@ -265,34 +264,17 @@ def _stage1_batch(db, xy, valid, keys, cameras, flux, cfg, cc: CascadeConfig, si
     return jax.tree_util.tree_map(lambda a: a[0], out) if squeeze else out
 
 
-def _attitude_of(r: Identification) -> Attitude:
-    """The camera one map's result reports, as the :class:`Attitude` :func:`relabel` reads (the frame
-    the kernel solved: a mirrored solution's centre flipped back)."""
-    x, y, z, w = (r.quaternion[i] for i in range(4))  # scalar-last
-    rot = jnp.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    ok = r.attitude_ok
-    rot = jnp.where(ok, rot, jnp.eye(3, dtype=rot.dtype))
-    focal = jnp.where(ok, r.focal, 1.0)
-    centre = jnp.where(ok, r.centre_xy * jnp.where(r.mirrored, jnp.asarray(MIRROR_FLIP), 1.0), 0.0)
-    zero = jnp.float32(0.0)
-    return Attitude(rotation=rot, quaternion=r.quaternion, ra_deg=zero, dec_deg=zero, roll_deg=zero,
-                    focal=focal, plate_scale=1.0 / focal, plate_scale_arcsec=ARCSEC_PER_RAD / focal,
-                    fov_deg=zero, centre_xy=centre, residual_arcsec=r.residual_arcsec,
-                    rms_arcsec=jnp.where(ok, r.rms_arcsec, 0.0), n_used=r.n_matched, ok=ok)
-
-
-def certify(db, xy, valid, res: Identification, cascade: CascadeConfig | None = None, *,
+def certify(db, xy, valid, res: Solution, cascade: CascadeConfig | None = None, *,
             optical_centre=None, focal=None, config=None) -> np.ndarray:
     """Which maps of a stage-1 improved-mode result ``res`` (``[B]`` fields) are finished: ``[B] bool``.
 
     ``xy [B, N, 2]`` / ``valid [B, N]``: the points given to stage 1 (input coordinates; a mirrored
-    solution is flipped here as :func:`~mvdt_jax.identify` flipped it); ``optical_centre`` ``[2]`` or
-    ``[B, 2]`` and ``focal`` (scalar or ``[B]``, input units per radian) as given to
-    :func:`~mvdt_jax.identify`; ``config``: the improved-mode :class:`MVDTConfig` (its relabel radius and
-    camera-fit options; default improved mode). The tests are :class:`CascadeConfig`'s."""
+    solution is flipped here as MVDT-SI flipped it); ``optical_centre`` ``[2]`` or ``[B, 2]`` and
+    ``focal`` (scalar or ``[B]``, input units per radian) as the camera told stage 1; ``config``: the
+    improved-mode :class:`MVDTConfig` (its relabel radius and camera-fit options; default improved mode).
+    The tests are :class:`CascadeConfig`'s."""
     cc = (cascade or CascadeConfig()).validate()
+    res = res._replace(detail=None)
     xy = jnp.asarray(xy, jnp.float32)
     b = xy.shape[0]
     cfg = config or make_config(None, "improved")
@@ -347,63 +329,55 @@ def _gather(idx, *arrays):
 
 
 @jax.jit
-def _scatter(res: Identification, sub: Identification, idx) -> Identification:
+def _scatter(res: Solution, sub: Solution, idx) -> Solution:
     """``res`` with rows ``idx [P]`` replaced by the rows of ``sub [P]`` (``idx < 0``: dropped)."""
     b = res.labels.shape[0]
     where = jnp.where(idx >= 0, idx, b)  # out of bounds: dropped
     return jax.tree_util.tree_map(lambda a, s: a.at[where].set(s.astype(a.dtype), mode="drop"), res, sub)
 
 
-def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: CascadeConfig | None = None,
-                     key=None, parity: str = "physical", optical_centre=None, focal=None, flux=None,
-                     check: bool = True, return_stats: bool = False, profile: bool = False, **overrides):
-    """Identify star maps with improved mode through the two-stage cascade (module docstring).
+def run_cascade(db, xy, valid, improved, cc: CascadeConfig, *, key=None, parity: str = "physical",
+                optical_centre=None, focal=None, flux=None, profile: bool = False) -> Solution:
+    """Improved mode through the two-stage cascade (module docstring), for :class:`mvdt_jax.Cascade`.
 
-    Same inputs and outputs as :func:`mvdt_jax.identify` with ``lam=None, mode="improved"``:
-    ``xy [N, 2]`` or ``[B, N, 2]`` (any unit), ``valid [N]`` / ``[B, N]``, ``parity``,
-    ``optical_centre`` ``[2]`` / ``[B, 2]`` (input units), ``focal`` scalar / ``[B]`` (input units per
-    radian), ``flux`` ``[N]`` / ``[B, N]`` (needed by ``stage1_reference="brightest"``), and
-    ``**overrides`` of :class:`MVDTConfig` / :class:`RunOptions` applied to both stages. ``cascade``:
-    the :class:`CascadeConfig` (default: its defaults). ``mode`` must be ``"improved"``: faithful mode
-    reports the best hypothesis of all references, with no relabel that makes a different start
-    converge to the same labels, so a cascade could not promise its labels.
-
-    Returns:
-        an :class:`~mvdt_jax.identify.Identification` (``[B, ...]``, or one map's fields for ``[N, 2]``);
-        with ``return_stats=True`` the pair ``(Identification, CascadeStats)`` (``profile=True``: the
-        stats carry each stage's wall time; it waits for every stage, so time throughput without it).
-    """
-    if mode != "improved":
-        raise ValueError(f"identify_cascade supports mode='improved' only, got {mode!r}")
-    cc = (cascade or CascadeConfig()).validate()
-    parity = resolve_parity(parity)
-    if "lam" in overrides or "config" in overrides:
-        raise ValueError("identify_cascade runs lam=None improved mode: pass stage-1 options in cascade=")
+    ``improved``: the improved-mode :class:`~mvdt_jax.MVDT` (λ=N) both stages run (stage 1 with
+    :class:`CascadeConfig`'s fewer references and hypotheses); ``xy [N, 2]`` or ``[B, N, 2]`` (any unit),
+    ``valid [N]`` / ``[B, N]``, ``parity``, ``optical_centre`` ``[2]`` / ``[B, 2]`` (input units),
+    ``focal`` scalar / ``[B]`` (input units per radian), ``flux`` ``[N]`` / ``[B, N]`` (needed by
+    ``stage1_reference="brightest"``). Returns the :class:`~mvdt_jax.Solution` (``[B, ...]``, or one
+    map's fields for ``[N, 2]``) with :class:`CascadeStats` as its ``detail`` (``profile=True``: with
+    each stage's wall time; it waits for every stage, so time throughput without it)."""
+    cc = cc.validate()
+    cfg, run = improved.config, improved.resolved_run
+    check = improved.check
     xy, valid, single = check_points(xy, valid) if check else as_batch(xy, valid, np)
     b, n = xy.shape[:2]
     if flux is not None:
         flux = np.asarray(flux, np.float32).reshape(b, n)
-    common = dict(mode="improved", key=key, parity=parity, optical_centre=optical_centre, focal=focal,
-                  flux=flux, check=False, **overrides)
+    common = dict(parity=parity, key=key, check=False, optical_centre=optical_centre, focal=focal, flux=flux)
     if b == 0 or n == 0:  # nothing to identify: the full path's empty result
-        res = identify(db, xy, valid, lam=None, **common)
-        if b == 0:  # identify's empty result keeps its one-point dummy width: give it the input's
+        res = identify_maps(db, xy, valid, cfg, run, **common)
+        if b == 0:  # the empty result keeps its one-point dummy width: give it the input's
             res = res._replace(labels=jnp.full((0, n), -1, jnp.int32),
                                residual_arcsec=jnp.full((0, n), jnp.nan, jnp.float32))
-        stats = CascadeStats(np.zeros(b, bool), 0, 0)
-        return _out(res, single, stats, return_stats)
+        return _out(res, single, CascadeStats(np.zeros(b, bool), 0, 0))
     t0 = time.perf_counter()
-    one_frame = single and parity != "auto"  # stage 1 returns its fields unbatched; stage 2 is identify's
-    res1, cert = _stage1(db, xy, valid, cc, overrides, parity=parity, key=key, optical_centre=optical_centre,
+    one_frame = single and parity != "auto"  # stage 1 returns its fields unbatched
+    res1, cert = _stage1(db, xy, valid, cc, cfg, run, parity=parity, key=key, optical_centre=optical_centre,
                          focal=focal, flux=flux, squeeze=one_frame)
     if profile:
         jax.block_until_ready(res1)
     t1 = time.perf_counter()
     cert = np.asarray(cert).reshape(b)  # the one wait of stage 1: which maps go on
     t2 = time.perf_counter()
-    if one_frame:
-        return _one_frame(db, xy, valid, res1, cert, cc, common, overrides, return_stats, profile,
-                          (t0, t1, t2))
+    cfg2, run2 = _stage2_setup(cc, cfg, improved.run, optical_centre is not None)
+    if one_frame:  # that result when certified, else the full path on the map itself (no gather)
+        res = res1
+        if not cert[0]:
+            res = identify_maps(db, xy[0], valid[0], cfg2, run2,
+                                **{**common, "flux": None if flux is None else flux[0]})
+        stage_s = _stage_times(profile, res, (t0, t1, t2))
+        return res._replace(detail=CascadeStats(cert, int(not cert[0]), int(not cert[0]), stage_s))
     undecided = np.nonzero(~cert)[0]
     m = undecided.size
     p = stage2_bucket(m, cc.min_bucket, b)
@@ -413,60 +387,38 @@ def identify_cascade(db, xy, valid=None, *, mode: str = "improved", cascade: Cas
         idx[:m] = undecided
         idx_j = jnp.asarray(idx)
         parts = [jnp.asarray(xy), jnp.asarray(valid)]
-        centre_b = optical_centre is not None and np.ndim(optical_centre) == 2
-        focal_b = focal is not None and np.ndim(focal) == 1 and np.size(focal) == b and b > 1
-        if centre_b:
-            parts.append(jnp.asarray(optical_centre, jnp.float32))
-        if focal_b:
-            parts.append(jnp.asarray(focal, jnp.float32))
         if flux is not None:
             parts.append(jnp.asarray(flux))
         got = list(_gather(idx_j, *parts))
-        sub_xy, sub_valid = got.pop(0), got.pop(0)
-        sub = _stage2_options(cc, common, overrides)
-        if centre_b:  # padding maps get a copy of a real map's centre (they have no valid point)
+        sub = dict(common, flux=got[2] if flux is not None else None)
+        # padding maps get a copy of a real map's centre and focal length (they have no valid point)
+        if optical_centre is not None and np.ndim(optical_centre) == 2:
             sub["optical_centre"] = np.asarray(optical_centre, np.float32)[np.maximum(idx, 0)]
-            got.pop(0)
-        if focal_b:
+        if focal is not None and np.ndim(focal) == 1 and np.size(focal) == b and b > 1:
             sub["focal"] = np.asarray(focal, np.float32)[np.maximum(idx, 0)]
-            got.pop(0)
-        if flux is not None:
-            sub["flux"] = got.pop(0)
-        res2 = identify(db, sub_xy, sub_valid, lam=None, **sub)
+        res2 = identify_maps(db, got[0], got[1], cfg2, run2, **sub)
         res = _scatter(res1, res2, idx_j)
-    stage_s = None
-    if profile:
-        jax.block_until_ready(res)
-        stage_s = (t1 - t0, t2 - t1, time.perf_counter() - t2)
-    return _out(res, single, CascadeStats(cert, int(m), int(p), stage_s), return_stats)
+    stage_s = _stage_times(profile, res, (t0, t1, t2))
+    return _out(res, single, CascadeStats(cert, int(m), int(p), stage_s))
 
 
-def _stage2_options(cc: CascadeConfig, common: dict, overrides: dict) -> dict:
-    """The keywords of stage 2's :func:`identify` call (``common``: the cascade call's own)."""
-    sub = dict(common)
-    if cc.stage2_buckets is not None and "buckets" not in overrides:
-        sub["buckets"] = cc.stage2_buckets
-    if cc.fast_stage2 and common.get("optical_centre") is not None:  # the fast fit needs the known centre
-        sub.setdefault("fast_first_fit", True)
-        sub.setdefault("fast_refine_fit", True)
-    return sub
+def _stage_times(profile: bool, res, t) -> tuple | None:
+    """Each stage's wall seconds (stage 1, the certification mask's transfer, stage 2) with ``profile``."""
+    if not profile:
+        return None
+    jax.block_until_ready(res)
+    return (t[1] - t[0], t[2] - t[1], time.perf_counter() - t[2])
 
 
-def _one_frame(db, xy, valid, res1, cert, cc, common, overrides, return_stats, profile, t):
-    """The cascade of one map (``xy [1, N, 2]``) given stage 1's unbatched result: that result when
-    certified, else the full path on the map itself (no gather into a padded batch, no scatter)."""
-    res = res1
-    if not cert[0]:
-        sub = _stage2_options(cc, common, overrides)
-        if sub["flux"] is not None:
-            sub["flux"] = sub["flux"][0]
-        res = identify(db, xy[0], valid[0], lam=None, **sub)
-    stage_s = None
-    if profile:
-        jax.block_until_ready(res)
-        stage_s = (t[1] - t[0], t[2] - t[1], time.perf_counter() - t[2])
-    stats = CascadeStats(cert, int(not cert[0]), int(not cert[0]), stage_s)
-    return (res, stats) if return_stats else res
+def _stage2_setup(cc: CascadeConfig, cfg: MVDTConfig, run: RunOptions, known_centre: bool):
+    """Stage 2's configuration and resolved run options (``run`` as the identifier holds it): the full
+    path, with :class:`CascadeConfig`'s size buckets where ``run`` leaves them to the mode, and the fast
+    camera fit with a known centre."""
+    if cc.stage2_buckets is not None and run.buckets is None:
+        run = replace(run, buckets=cc.stage2_buckets)
+    if cc.fast_stage2 and known_centre:  # the fast fit needs the known centre
+        cfg = replace(cfg, fast_first_fit=True, fast_refine_fit=True)
+    return cfg, run.resolved("improved")
 
 
 def stage1_sizes(n: int, buckets: int) -> tuple:
@@ -477,38 +429,26 @@ def stage1_sizes(n: int, buckets: int) -> tuple:
                         | {n}))
 
 
-def _stage1_setup(cc: CascadeConfig, overrides: dict) -> tuple[MVDTConfig, RunOptions]:
-    """Stage 1's improved-mode :class:`MVDTConfig` and resolved :class:`RunOptions` for the cascade
-    call's ``overrides``."""
-    cfg_over, run_over = split_options(dict(overrides))
-    full_rounds = cfg_over.get("refine_rounds", make_config(None, "improved").refine_rounds)
-    stage1 = {"reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
-              "refine_rounds": min(cc.stage1_refine_rounds, full_rounds), "fast_first_fit": cc.fast_first_fit,
-              "fast_refine_fit": cc.fast_final_fit}
-    cfg = make_config(cc.stage1_lam, "improved", **{**cfg_over, **stage1})
-    run_over.pop("buckets", None)  # stage 1's paddings are stage1_buckets'
-    if cc.stage1_chunk is not None:
-        run_over["chunk"] = cc.stage1_chunk
-    return cfg, RunOptions(**run_over).resolved("improved")
-
-
 @lru_cache(maxsize=64)
-def _stage1_setup_cached(cc: CascadeConfig, override_items: tuple) -> tuple[MVDTConfig, RunOptions]:
-    """:func:`_stage1_setup` once per configuration: building and validating the two dataclasses on
-    every call is a visible part of one frame's latency (docs/CASCADE.md)."""
-    return _stage1_setup(cc, dict(override_items))
+def _stage1_setup(cc: CascadeConfig, cfg: MVDTConfig, run: RunOptions) -> tuple[MVDTConfig, RunOptions]:
+    """Stage 1's improved-mode :class:`MVDTConfig` and run options (cached: building and validating the
+    dataclasses on every call is a visible part of one frame's latency, docs/CASCADE.md)."""
+    stage1 = {"reference": cc.stage1_reference, "verify_top": cc.stage1_verify_top,
+              "refine_rounds": min(cc.stage1_refine_rounds, cfg.refine_rounds),
+              "fast_first_fit": cc.fast_first_fit, "fast_refine_fit": cc.fast_final_fit}
+    cfg1 = replace(cfg, lam=cc.stage1_lam, **stage1).validate()
+    if cc.stage1_chunk is not None:
+        run = replace(run, chunk=cc.stage1_chunk)
+    return cfg1, run
 
 
-def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, optical_centre, focal, flux,
-            squeeze: bool = False):
-    """Stage 1 and its certification for a ``[B, N]`` host batch -> (Identification ``[B, ...]``, certified
+def _stage1(db, xy, valid, cc: CascadeConfig, cfg: MVDTConfig, run: RunOptions, *, parity, key,
+            optical_centre, focal, flux, squeeze: bool = False):
+    """Stage 1 and its certification for a ``[B, N]`` host batch -> (Solution ``[B, ...]``, certified
     ``[B]`` device array); ``parity="auto"`` runs both parities and keeps, per map, what
     :func:`~mvdt_jax.parity.choose_parity` keeps (and its certification). ``squeeze`` (``B == 1``, one
     parity): the one map's fields and a scalar flag."""
-    try:
-        cfg, run = _stage1_setup_cached(cc, tuple(sorted(overrides.items())))
-    except TypeError:  # an unhashable override value: built anew (make_config says what is wrong with it)
-        cfg, run = _stage1_setup(cc, overrides)
+    cfg, run = _stage1_setup(cc, cfg, run)
     n = xy.shape[1]
     sizes = stage1_sizes(n, cc.stage1_buckets)
     out = []
@@ -530,12 +470,7 @@ def _stage1(db, xy, valid, cc: CascadeConfig, overrides: dict, *, parity, key, o
     return res, jnp.where(res.mirrored, ok_m, ok_p)
 
 
-def _out(res, single, stats, return_stats):
+def _out(res, single, stats):
     if single:  # one compiled program, not an eager slice per field
         res = trim_batch(res, 1, True)
-    return (res, stats) if return_stats else res
-
-
-def identify_cascade_stats(db, xy, valid=None, **kwargs) -> tuple[Identification, CascadeStats]:
-    """:func:`identify_cascade` with its :class:`CascadeStats` (which stage decided each map)."""
-    return identify_cascade(db, xy, valid, return_stats=True, **kwargs)
+    return res._replace(detail=stats)

@@ -7,7 +7,8 @@
   id, the J2000 direction of its observed ray and the residual to its catalog star; optionally a FITS
   WCS, the centroids and a figure per frame. Many files (or a glob) are identified in one batch.
 
-Parsing and printing only: the pipeline is :mod:`mvdt_jax.solve` (and :mod:`mvdt_jax.image`).
+Parsing and printing only: the pipeline is :class:`mvdt_jax.Solver` (:mod:`mvdt_jax.frames`, and
+:mod:`mvdt_jax.image` for images).
 
 Exit status: 0 on success -- also when a frame cannot be identified (all ids -1, and a message); 2 for
 a malformed input file, a bad option or an output that cannot be written (one ``error: ...`` line on
@@ -28,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, compile_cache
+from .frames import Frame, FrameError, Solver, frame_camera, frame_identifier, guess_frame_size
 from .io import CentroidFileError, identification_rows, read_centroid_table
-from .solve import Camera, Frame, SolveError, guess_frame_size, solve_frames
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg", ".bmp", ".gif", ".fits", ".fit", ".fts",
                   ".fits.gz", ".fit.gz", ".fts.gz")
@@ -41,10 +42,10 @@ class CliError(Exception):
 
 
 def guess_width_px(xy_px) -> int:
-    """Default frame width of a centroid list (:func:`mvdt_jax.solve.guess_frame_size`)."""
+    """Default frame width of a centroid list (:func:`mvdt_jax.frames.guess_frame_size`)."""
     try:
         return guess_frame_size(xy_px)[0]
-    except SolveError as exc:
+    except FrameError as exc:
         raise CliError(str(exc)) from None
 
 
@@ -65,11 +66,11 @@ def _demo(args) -> int:
                        phi=args.phi)
     lam = None if args.lam in (None, "N") else int(args.lam)
     t0 = time.perf_counter()
-    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, parity=maps.parity)
+    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, camera=maps.camera.told(focal=False))
     jax.block_until_ready(res.labels)
     t_first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, parity=maps.parity)
+    res = mj.identify(db, maps.xy, maps.valid, lam=lam, key=key_refs, camera=maps.camera.told(focal=False))
     jax.block_until_ready(res.labels)
     t_run = time.perf_counter() - t0
     m = mj.evaluate(res.labels, maps.truth, maps.valid)
@@ -176,7 +177,7 @@ def _camera_for(item: Loaded, args) -> tuple:
     if w is None or h is None:
         try:
             gw, _ = guess_frame_size(item.frame.xy_px)
-        except SolveError as exc:
+        except FrameError as exc:
             raise CliError(str(exc)) from None
         w = gw if w is None else w
         h = w if h is None else h
@@ -188,14 +189,13 @@ def _camera_for(item: Loaded, args) -> tuple:
         if parity is None:
             parity = item.contest.parity
             notes.append(f"{item.contest.name} of the contest2019 data set: a mirrored data set, solved "
-                         "with --parity mirrored (SPEC 'Parity')")
+                         "with --parity mirrored (docs/ALGORITHM.md §3.1)")
         if centre is None and (w, h) == (item.contest.width_px, item.contest.height_px):
             centre = item.contest.centre_px
-    cam = Camera(fov_deg=float(args.fov), width_px=int(w), height_px=int(h), centre_px=centre,
-                 parity=parity or "physical", fit_centre=bool(args.fit_centre))
     try:
-        cam.validate()
-    except SolveError as exc:
+        cam = frame_camera(float(args.fov), int(w), int(h), centre_px=centre, parity=parity or "physical",
+                           fit_centre=bool(args.fit_centre))
+    except FrameError as exc:
         raise CliError(str(exc)) from None
     return cam, notes
 
@@ -347,10 +347,11 @@ def _identify(args) -> int:
     for (cam, catalog), members in _progress(groups.items(), len(groups), show and len(groups) > 1,
                                              "solving"):
         try:
-            sols = solve_frames([it.frame for it, _ in members], cam, catalog=catalog,
-                                mag_limit=args.mag_limit, mode=args.mode, lam=lam, seed=args.seed,
-                                database_cache=None if args.no_cache else "auto")
-        except SolveError as exc:
+            solver = Solver(cam, identifier=frame_identifier(cam, args.mode, lam), catalog=catalog,
+                            mag_limit=args.mag_limit, seed=args.seed,
+                            database_cache=None if args.no_cache else "auto")
+            sols = solver.solve_many([it.frame for it, _ in members])
+        except FrameError as exc:
             raise CliError(str(exc)) from None
         for (it, notes), sol in zip(members, sols, strict=True):
             sol.summary["notes"] = notes + sol.summary["notes"]

@@ -1,6 +1,7 @@
 """Configuration: the algorithm (:class:`MVDTConfig` and its presets) and how a batch is run
-(:class:`RunOptions`). Both are frozen and validated; a frame's camera is :class:`mvdt_jax.Camera`,
-and the database's own options (depth, skip ranks) are :func:`mvdt_jax.build_database`'s.
+(:class:`RunOptions`). Both are frozen and validated; the camera is :class:`mvdt_jax.Camera`, and the
+database's own options (depth, skip ranks) are :func:`mvdt_jax.build_database`'s (the identifier
+:class:`mvdt_jax.MVDT` carries its ``skip_ranks``).
 
 Run options change how many maps are vectorised at once and which compiled kernel runs them, not
 what is computed for a map (the check of improved-mode labels across chunk widths: docs/ALGORITHM.md
@@ -9,7 +10,7 @@ what is computed for a map (the check of improved-mode labels across chunk width
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -39,7 +40,7 @@ class MVDTConfig:
     off ``f`` by more than this fraction. fast_first_fit: with a known optical centre, the first camera
     fit (from the winning hypothesis' labels, before the first relabel) by
     ``fit_attitude_one(..., fast=True)`` -- the same optimum to float32 rounding at a third of the cost,
-    not bit-identical (the cascade sets it; :func:`mvdt_jax.identify` keeps the default fit).
+    not bit-identical (the cascade sets it; improved mode itself keeps the default fit).
     fast_refine_fit: ... and the same fast fit for the fits after each relabel (the reported camera).
     """
 
@@ -107,16 +108,23 @@ IMPROVED = dict(reference="centre", n_cand=3, one_to_one=True, refine=True, reje
                 verify_top=64)
 """The switches that make ``mode="improved"`` (each can be turned off for an ablation)."""
 
-SVST_SI = MVDTConfig(lam=1, views=1, triangles=1)
+
+def config_mode(cfg: MVDTConfig) -> str:
+    """``"improved"`` when ``cfg`` has any of :data:`IMPROVED`'s switches (an ablation that turns some
+    off is still improved mode), else ``"faithful"``: which :data:`RUN_DEFAULTS` suit its kernel."""
+    return "improved" if any(getattr(cfg, k) == v for k, v in IMPROVED.items()) else "faithful"
+
+
+SVST_SI_CONFIG = MVDTConfig(lam=1, views=1, triangles=1)
 """The paper's single-view single-triangle baseline: triangle {M0, M1, M2} of one random reference."""
 
 
 @dataclass(frozen=True)
 class RunOptions:
-    """How :func:`mvdt_jax.identify` runs a batch (hashable; none of it is meant to change a label).
+    """How MVDT-SI (:class:`mvdt_jax.MVDT`) runs a batch (hashable; none of it is meant to change a label).
 
     chunk: maps vectorised at once (``None``: the mode's default, :data:`RUN_DEFAULTS`);
-    buckets: hypothesis kernels by padded size (:func:`mvdt_jax.identify.size_buckets`; 1 = every map
+    buckets: hypothesis kernels by padded size (:func:`mvdt_jax.batching.size_buckets`; 1 = every map
     at the batch's padded size; each is one more kernel to compile; ``None``: the mode's default);
     devices: local devices that share the batch axis (``None``: all).
     """
@@ -140,36 +148,11 @@ class RunOptions:
                        buckets=d.buckets if self.buckets is None else int(self.buckets)).validate()
 
 
-RUN_FIELDS = tuple(f.name for f in fields(RunOptions))
 RUN_DEFAULTS = {"faithful": RunOptions(chunk=16, buckets=3), "improved": RunOptions(chunk=64, buckets=2)}
 """Per mode, the chunk width and size buckets the committed results were made with. Faithful: 16, the
 fastest width with size buckets; improved: 64, and 2 buckets because its hypothesis kernel is the larger
 to compile (a third gives the same labels a little faster but a markedly longer first call;
 docs/ALGORITHM.md §11)."""
-
-
-DATABASE_OPTIONS = ("skip_ranks",)
-"""Options of the guide database (:func:`mvdt_jax.build_database`), not of the algorithm: an options
-dict that mixes them (a sweep's ``algorithm.options``) is split by :func:`split_database_options`."""
-
-FRAME_PROFILE = dict(skip_window=2048, n_cand=10)
-"""Improved mode's switches for real camera frames (the frame pipeline, :mod:`mvdt_jax.solve`): a wider
-candidate search, for frames whose detections miss many catalog stars (docs/ALGORITHM.md §7)."""
-FRAME_DATABASE = dict(skip_ranks=7)
-"""The guide database those frames need: views that miss up to four of a reference's 7 nearest catalog
-neighbours."""
-
-
-def split_database_options(options: dict) -> tuple[dict, dict]:
-    """``options`` split into algorithm options and :data:`DATABASE_OPTIONS`."""
-    db = {k: v for k, v in options.items() if k in DATABASE_OPTIONS}
-    return {k: v for k, v in options.items() if k not in DATABASE_OPTIONS}, db
-
-
-def split_options(options: dict) -> tuple[dict, dict]:
-    """``options`` split into :class:`MVDTConfig` fields and :class:`RunOptions` fields."""
-    run = {k: v for k, v in options.items() if k in RUN_FIELDS}
-    return {k: v for k, v in options.items() if k not in RUN_FIELDS}, run
 
 
 def make_config(lam=None, mode="faithful", **overrides) -> MVDTConfig:

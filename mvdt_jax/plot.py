@@ -29,7 +29,7 @@ def _star_sizes(mags):
 def plot_identification(path, point_ids, xy_px, labels, solution_summary, att, cat, image=None) -> None:
     """Write a PNG of one frame.
 
-    ``xy_px [N, 2]`` and ``labels [N]`` (catalog ids, -1 none) as :class:`mvdt_jax.solve.FrameSolution`
+    ``xy_px [N, 2]`` and ``labels [N]`` (catalog ids, -1 none) as :class:`mvdt_jax.FrameSolution`
     gives them; ``solution_summary``: its ``summary``; ``att``: its attitude (``None`` when not
     identified); ``image [H, W]``: the frame's pixels, drawn underneath (square-root stretch) when
     given. Without an image the figure has two panels like the paper's Figs. 10-13.

@@ -16,10 +16,11 @@ Protocols (SPEC "Simulation protocols"):
   brighter id; chains followed, so a star's flux always ends in a kept blob); ``phi`` missing stars;
   ``sigma`` false stars uniform in the frame.
 - ``camera`` (camera-realistic, :mod:`mvdt_jax.camera_sim`): a deep SKY catalog seen through a
-  :class:`~mvdt_jax.camera_sim.CameraModel` (soft detection limit, magnitude and colour scatter, flux-
+  :class:`~mvdt_jax.Camera` and :class:`~mvdt_jax.camera_sim.Detector` (soft detection limit, magnitude
+  and colour scatter, flux-
   dependent centroid noise, radial distortion, false detections as a rate, chained merging, the
   brightest ``max_detections`` kept), labelled with the guide database's ids; same frame conventions
-  as ``sensor``. ``sigma``/``phi`` must be 0 (the camera model sets false and missing stars).
+  as ``sensor``. ``sigma``/``phi`` must be 0 (the detector sets false and missing stars).
 
 Every map is padded to ``n_max`` points, valid points first in random order; a map with more than
 ``n_max`` points raises instead of being truncated.
@@ -29,47 +30,17 @@ from __future__ import annotations
 
 import math
 from functools import partial
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .camera import Camera
 from .database import GuideDatabase
 from .geometry import tangent_basis
+from .star_maps import StarMaps, as_key, check_count
 
 PROTOCOLS = ("paper", "sensor", "camera")
-
-
-class StarMaps(NamedTuple):
-    """A batch of simulated maps.
-
-    xy ``[B, N, 2] float32``: centroids (paper: tangent units x scale; sensor: pixels, x right, y down);
-    valid ``[B, N] bool``; truth ``[B, N] int32``: catalog id, ``-1`` false star (also on padding);
-    parity: ``"physical"`` for every protocol (pass it to :func:`mvdt_jax.identify`; a mirrored data
-    set such as the contest2019 maps says ``"mirrored"``);
-    info: per-map ground truth, ``[B]`` / ``[B, 3]`` arrays (paper: ``centre_id``, ``scale``,
-    ``rotation_rad``; sensor: ``boresight``, ``roll_rad``, ``f_px``; camera: those of sensor plus the
-    per-point ``kind [B, N] int8`` (0 padding, 1 guide star, 2 real star not in the guide catalog,
-    3 false detection, 4 merged blend), ``mag_inst [B, N]``, ``flux [B, N]`` and the per-map counts
-    ``n_in_frame``, ``n_detected``, ``n_false``: see :func:`mvdt_jax.camera_sim.simulate_camera`).
-    """
-
-    xy: jax.Array
-    valid: jax.Array
-    truth: jax.Array
-    parity: str
-    info: dict
-
-    @property
-    def n_maps(self) -> int:
-        return int(self.xy.shape[0])
-
-
-def _as_key(key):
-    if isinstance(key, int | np.integer):
-        return jax.random.PRNGKey(int(key))
-    return key
 
 
 def _shuffle_compact(key, xy, valid, truth, n_max):
@@ -192,16 +163,10 @@ def _simulate_batch(keys, db, sigma, phi, *, protocol, n_max, n_false_slots, n_c
     return jax.vmap(lambda k: fn(k, sigma=sigma, phi=phi))(keys)
 
 
-def _check_count(name, value):
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 0:
-        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    return int(value)
-
-
 def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper", sigma: int = 0,
              phi: int = 0, n_max: int | None = None, *, width_px: int = 1024, height_px: int | None = None,
              noise_px: float = 0.5, merge_px: float = 2.0, n_candidates: int | None = None,
-             camera=None, sky=None) -> StarMaps:
+             camera=None, detector=None, sky=None) -> StarMaps:
     """Simulate ``n_maps`` star maps of ``db``'s FOV.
 
     Args:
@@ -214,30 +179,34 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
             ``db`` spans the width; ``height_px`` defaults to ``width_px``, and must not exceed it: the
             database covers a square field; ``n_candidates``: how many catalog stars a frame may hold
             before merging; default capacity + 16).
-        camera, sky: camera protocol only: a :class:`~mvdt_jax.camera_sim.CameraModel` (or a preset
-            name of ``conf/camera/``) and the sky :class:`~mvdt_jax.catalog.Catalog` it sees; there
-            ``n_max`` defaults to ``camera.max_detections`` and ``n_candidates`` is the number of sky
-            stars a frame may hold (default: the most any frame can hold).
+        camera, detector, sky: camera protocol only: a :class:`~mvdt_jax.Camera` with a
+            :class:`~mvdt_jax.camera_sim.Detector` (or a preset name of
+            :func:`~mvdt_jax.camera_sim.camera_presets`) and the sky :class:`~mvdt_jax.catalog.Catalog`
+            it sees; there ``n_max`` defaults to ``detector.max_detections`` and ``n_candidates`` is
+            the number of sky stars a frame may hold (default: the most any frame can hold).
     Returns:
         :class:`StarMaps` with ``xy [B, n_max, 2]``, ``valid [B, n_max]``, ``truth [B, n_max]``.
     """
     if protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {protocol!r}; allowed: {', '.join(PROTOCOLS)}")
-    n_maps = _check_count("n_maps", n_maps)
+    n_maps = check_count("n_maps", n_maps)
     if n_maps == 0:
         raise ValueError("n_maps must be >= 1")
-    sigma = _check_count("sigma", sigma)
-    phi = _check_count("phi", phi)
+    sigma = check_count("sigma", sigma)
+    phi = check_count("phi", phi)
     if protocol == "camera":
         if sigma or phi:
             raise ValueError("protocol='camera' takes its false and missing stars from the camera model "
                              "(false_rate, detect_mag50): sigma and phi must be 0")
         from .camera_sim import simulate_camera
 
-        return simulate_camera(db, key, n_maps, camera=camera, sky=sky, n_max=n_max, n_sky_cand=n_candidates)
+        return simulate_camera(db, key, n_maps, camera=camera, detector=detector, sky=sky, n_max=n_max,
+                               n_sky_cand=n_candidates)
+    if camera is not None or detector is not None or sky is not None:
+        raise ValueError(f"camera, detector and sky are for protocol='camera' only, not {protocol!r}")
     if n_max is None:
         n_max = db.capacity + sigma
-    n_max = _check_count("n_max", n_max)
+    n_max = check_count("n_max", n_max)
     if n_max < 1:
         raise ValueError("n_max must be >= 1")
     if protocol == "sensor":
@@ -251,7 +220,7 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
         if not (np.isfinite(noise_px) and noise_px >= 0 and np.isfinite(merge_px) and merge_px >= 0):
             raise ValueError("noise_px and merge_px must be finite and >= 0")
     n_cand = int(n_candidates) if n_candidates is not None else min(db.n_stars, db.capacity + 16)
-    keys = jax.random.split(_as_key(key), n_maps)
+    keys = jax.random.split(as_key(key), n_maps)
     xy, valid, truth, overflow, info = _simulate_batch(
         keys, db, jnp.int32(sigma), jnp.int32(phi), protocol=protocol, n_max=n_max,
         n_false_slots=n_max, n_cand=n_cand, width_px=int(width_px),
@@ -263,4 +232,10 @@ def simulate(db: GuideDatabase, key, n_maps: int = 1024, protocol: str = "paper"
             f"{int(jnp.sum(overflow))} of {n_maps} simulated maps hold more points than n_max={n_max} "
             f"(or a sensor frame more than n_candidates={n_cand} catalog stars): raise n_max / n_candidates"
         )
-    return StarMaps(xy=xy, valid=valid, truth=truth, parity="physical", info=info)
+    if protocol == "paper":  # each map's scale is its focal length (map units per tangent-plane unit)
+        camera = Camera(focal_px=np.asarray(info["scale"], np.float64))
+    else:  # the optical axis at the frame centre, in the simulator's corner-based coordinates
+        h = int(width_px if height_px is None else height_px)
+        camera = Camera(width_px=int(width_px), height_px=h, fov_deg=float(db.fov_deg),
+                        centre_px=(width_px / 2.0, h / 2.0))
+    return StarMaps(xy=xy, valid=valid, truth=truth, camera=camera, info=info)

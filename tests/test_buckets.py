@@ -1,4 +1,4 @@
-"""Size buckets (identify._map_chunks) and the sum-ordered feature tables of the window matcher."""
+"""Size buckets (batching.map_chunks) and the sum-ordered feature tables of the window matcher."""
 
 import importlib
 
@@ -9,7 +9,8 @@ import pytest
 
 import mvdt_jax as mj
 
-idm = importlib.import_module("mvdt_jax.identify")
+idm = importlib.import_module("mvdt_jax.batching")
+cfgm = importlib.import_module("mvdt_jax.config")
 
 EXACT_FIELDS = ("labels", "n_matched", "score", "ref_index", "ref_view", "ref_star", "window_certified",
                 "strip_certified", "identified")
@@ -56,8 +57,8 @@ def test_buckets_give_the_unbucketed_labels(db12, ragged, lam):
     # chunk=4: 12 chunks, enough to bucket (the default 16 would run one kernel); the 72-point bucket
     # runs its hypotheses in sub-chunks of 2
     assert idm.hypothesis_sub_chunk(72, 4) == 2 and idm.hypothesis_sub_chunk(40, 4) == 4
-    one = _np(mj.identify(db12, xy, valid, lam=lam, key=3, buckets=1, chunk=4))
-    three = _np(mj.identify(db12, xy, valid, lam=lam, key=3, buckets=3, chunk=4))
+    one = _np(mj.solve(mj.MVDT.of(lam, buckets=1, chunk=4), db12, xy, valid, key=3))
+    three = _np(mj.solve(mj.MVDT.of(lam, buckets=3, chunk=4), db12, xy, valid, key=3))
     for field in EXACT_FIELDS:
         np.testing.assert_array_equal(getattr(three, field), getattr(one, field), err_msg=field)
     assert np.all(three.labels[~valid] == -1)
@@ -70,7 +71,7 @@ def test_buckets_give_the_unbucketed_labels(db12, ragged, lam):
 @pytest.mark.slow  # bucketed labels: also test_buckets_give_the_unbucketed_labels (slow)
 def test_bucketed_batch_equals_single_maps(db12, ragged):
     xy, valid = ragged
-    batch = _np(mj.identify(db12, xy, valid, buckets=3, chunk=4))
+    batch = _np(mj.solve(mj.MVDT.of(buckets=3, chunk=4), db12, xy, valid))
     for b in (0, 7, 20):
         one = _np(mj.identify(db12, xy[b], valid[b]))
         np.testing.assert_array_equal(one.labels, batch.labels[b])
@@ -99,12 +100,12 @@ def _cond_branch_counts(jaxpr) -> list:
 def test_small_batches_use_one_kernel(db12, ragged):
     """Below BUCKET_MIN_CHUNKS chunks per bucket the extra compiles would not pay: one branch."""
     xy, valid = ragged
-    cfg = idm.make_config(None, "faithful")
-    run = idm.RunOptions(chunk=4, buckets=3)
+    cfg = cfgm.make_config(None, "faithful")
+    run = cfgm.RunOptions(chunk=4, buckets=3)
     n_chunks = idm.BUCKET_MIN_CHUNKS * run.buckets
 
     def counts(b):
-        return _cond_branch_counts(jax.make_jaxpr(lambda x, v: idm._map_chunks(
+        return _cond_branch_counts(jax.make_jaxpr(lambda x, v: idm.map_chunks(
             db12, x, v, jax.random.split(jax.random.PRNGKey(0), b), jax.numpy.zeros((b, 3)), cfg, run))(
             xy[:b], valid[:b]))
 
@@ -115,14 +116,14 @@ def test_small_batches_use_one_kernel(db12, ragged):
 def test_large_batches_of_few_big_chunks_use_buckets(db12, ragged):
     """BUCKET_MIN_MAPS maps in as few as ``buckets`` chunks (improved mode's 64-map chunks) bucket,
     far below ``BUCKET_MIN_CHUNKS * buckets`` chunks; fewer chunks than buckets do not."""
-    cfg = idm.make_config(None, "improved")
-    run = idm.RunOptions(buckets=3).resolved("improved")  # a 3-way switch: no other cond has 3 branches
+    cfg = cfgm.make_config(None, "improved")
+    run = cfgm.RunOptions(buckets=3).resolved("improved")  # a 3-way switch: no other cond has 3 branches
     b = run.chunk * run.buckets
     assert idm.BUCKET_MIN_MAPS <= b < run.chunk * idm.BUCKET_MIN_CHUNKS * run.buckets
     xy, valid = (np.tile(a, (-(-b // len(a)),) + (1,) * (a.ndim - 1)) for a in ragged)
 
     def counts(m):
-        return _cond_branch_counts(jax.make_jaxpr(lambda x, v: idm._map_chunks(
+        return _cond_branch_counts(jax.make_jaxpr(lambda x, v: idm.map_chunks(
             db12, x, v, jax.random.split(jax.random.PRNGKey(0), m), jax.numpy.zeros((m, 3)), cfg, run))(
             xy[:m], valid[:m]))
 
@@ -153,11 +154,11 @@ def test_bucketed_second_batch_does_not_retrace(db12, ragged):
     xy, valid = ragged
     small = valid.copy()
     small[:, 20:] = False  # every map in the smallest bucket
-    mj.identify(db12, xy, small, chunk=4)
+    mj.solve(mj.MVDT.of(chunk=4), db12, xy, small)
     before = idm.trace_count()
-    res = _np(mj.identify(db12, xy[::-1], valid[::-1], chunk=4))
+    res = _np(mj.solve(mj.MVDT.of(chunk=4), db12, xy[::-1], valid[::-1]))
     assert idm.trace_count() == before
-    one = _np(mj.identify(db12, xy[::-1], valid[::-1], chunk=4, buckets=1))
+    one = _np(mj.solve(mj.MVDT.of(chunk=4, buckets=1), db12, xy[::-1], valid[::-1]))
     np.testing.assert_array_equal(res.labels, one.labels)
 
 

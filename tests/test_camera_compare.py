@@ -33,7 +33,7 @@ def test_brightest_references_are_the_brightest(frames):
     flux = np.asarray(maps.info["flux"])
     lam = 6
     kw = dict(lam=lam, mode="improved", optical_centre=(W_PX / 2, H_PX / 2), focal=base.f_px)
-    res = mj.identify(db, maps.xy, maps.valid, reference="brightest", flux=flux, **kw)
+    res = mj.solve(mj.MVDT.of(reference="brightest", **kw), db, maps.xy, maps.valid, flux=flux)
     valid = np.asarray(maps.valid)
     ref = np.asarray(res.ref_index)
     assert (ref >= 0).sum() >= 8  # most frames solve from their 6 brightest points
@@ -42,27 +42,26 @@ def test_brightest_references_are_the_brightest(frames):
         assert ref[b] in brightest
     # the flux decides: reversing it makes the faintest points the references
     inverse = np.divide(1.0, flux, out=np.zeros_like(flux), where=valid)
-    rev = mj.identify(db, maps.xy, maps.valid, reference="brightest", flux=inverse, **kw)
+    rev = mj.solve(mj.MVDT.of(reference="brightest", **kw), db, maps.xy, maps.valid, flux=inverse)
     for b in np.nonzero(np.asarray(rev.ref_index) >= 0)[0]:
         faintest = np.argsort(np.where(valid[b], flux[b], np.inf), kind="stable")[:lam]
         assert int(rev.ref_index[b]) in faintest
     # other reference rules ignore the flux
-    a = mj.identify(db, maps.xy, maps.valid, **kw)
-    c = mj.identify(db, maps.xy, maps.valid, flux=np.zeros_like(flux), **kw)
+    a = mj.solve(mj.MVDT.of(**kw), db, maps.xy, maps.valid)
+    c = mj.solve(mj.MVDT.of(**kw), db, maps.xy, maps.valid, flux=np.zeros_like(flux))
     np.testing.assert_array_equal(np.asarray(a.labels), np.asarray(c.labels))
 
 
 def test_brightest_references_need_a_flux(frames):
     _, _, db, maps = frames
     with pytest.raises(ValueError, match="needs flux"):
-        mj.identify(db, maps.xy, maps.valid, lam=4, mode="improved", reference="brightest")
+        mj.solve(mj.MVDT.of(4, mode="improved", reference="brightest"), db, maps.xy, maps.valid)
     with pytest.raises(ValueError, match="flux must be finite"):
-        mj.identify(db, maps.xy, maps.valid, lam=4, mode="improved", reference="brightest",
-                    flux=np.ones((3, 3)))
+        mj.solve(mj.MVDT.improved(4, reference="brightest"), db, maps.xy, maps.valid, flux=np.ones((3, 3)))
     with pytest.raises(ValueError, match="reference must be"):
-        mj.identify(db, maps.xy, maps.valid, lam=4, reference="faintest")
-    empty = mj.identify(db, np.zeros((2, 0, 2)), np.zeros((2, 0), bool), lam=4, mode="improved",
-                        reference="brightest", flux=np.zeros((2, 0)))
+        mj.solve(mj.MVDT.of(4, reference="faintest"), db, maps.xy, maps.valid)
+    empty = mj.solve(mj.MVDT.improved(4, reference="brightest"), db, np.zeros((2, 0, 2)),
+                     np.zeros((2, 0), bool), flux=np.zeros((2, 0)))
     assert empty.labels.shape == (2, 0)
 
 

@@ -10,15 +10,18 @@ from astropy.wcs import WCS
 
 import mvdt_jax as mj
 from mvdt_jax.camera_sim import (
+    GENERIC_CAMERA,
     KIND_BLEND,
     KIND_FALSE,
     KIND_GUIDE,
     KIND_PAD,
     KIND_SKY,
-    CameraModel,
+    Detector,
     _merge,
+    camera_fields,
     camera_presets,
     load_camera_preset,
+    split_camera_fields,
 )
 from mvdt_jax.catalog import Catalog
 from mvdt_jax.geometry import tangent_basis, unit_to_radec
@@ -95,13 +98,15 @@ def test_catalog_colour(contest, sky):
 
 def test_presets():
     assert {"esa_tetra3", "openstartracker", "generic"} <= set(camera_presets())
-    esa = load_camera_preset("esa_tetra3")
-    assert (esa.width_px, esa.height_px, esa.fov_deg, esa.name) == (1024, 768, 11.4, "esa_tetra3")
-    ost = load_camera_preset("openstartracker")
+    esa, esa_det, name = load_camera_preset("esa_tetra3")
+    assert (esa.width_px, esa.height_px, esa.fov_deg, name) == (1024, 768, 11.4, "esa_tetra3")
+    assert esa_det.detect_mag50 == 7.75 and esa_det.max_detections == 60
+    ost, _, _ = load_camera_preset("openstartracker")
     assert (ost.width_px, ost.height_px, ost.fov_deg) == (1392, 1040, 6.1)
-    generic = load_camera_preset("generic")
-    assert generic == CameraModel(name="generic")  # the defaults are the generic camera
-    assert CameraModel.from_dict(esa.to_dict()) == esa
+    assert load_camera_preset("generic") == (GENERIC_CAMERA, Detector(), "generic")  # the defaults
+    flat = camera_fields(esa, esa_det, name)  # what records store: the same keys as the preset file
+    assert split_camera_fields(flat) == (esa, esa_det, name)
+    assert set(flat) == {"name", "width_px", "height_px", "fov_deg", "k1", *Detector.__dataclass_fields__}
     with pytest.raises(ValueError, match="no camera preset"):
         load_camera_preset("nonesuch")
 
@@ -114,16 +119,16 @@ def test_presets():
 ])
 def test_bad_camera_is_one_line(bad):
     with pytest.raises(ValueError) as exc:
-        CameraModel.from_dict(bad)
+        split_camera_fields(bad)
     assert "\n" not in str(exc.value)
 
 
 def test_bad_simulate_arguments(db, sky):
-    cam = CameraModel(**IDEAL)
+    cam = IDEAL
     for kw, match in ((dict(camera=cam, sky=sky, sigma=1), "sigma and phi"),
                       (dict(camera=None, sky=sky), "needs camera"),
                       (dict(camera=cam, sky=None), "needs sky"),
-                      (dict(camera=CameraModel(**IDEAL | dict(detect_mag50=-5.0)), sky=sky), "brighter than"),
+                      (dict(camera=IDEAL | dict(detect_mag50=-5.0), sky=sky), "brighter than"),
                       (dict(camera=cam, sky=mj.load_catalog("contest2019")), "do not match")):
         with pytest.raises(ValueError, match=match) as exc:
             mj.simulate(db, 0, 2, protocol="camera", **kw)
@@ -132,7 +137,7 @@ def test_bad_simulate_arguments(db, sky):
 
 def test_overflow_raises(db, sky):
     with pytest.raises(ValueError, match="16 of 16 camera frames.*n_max=4.*n_sky_cand=5") as exc:
-        mj.simulate(db, 0, 16, protocol="camera", camera=CameraModel(**IDEAL), sky=sky, n_candidates=5,
+        mj.simulate(db, 0, 16, protocol="camera", camera=IDEAL, sky=sky, n_candidates=5,
                     n_max=4)
     assert "\n" not in str(exc.value)
 
@@ -157,7 +162,7 @@ def test_same_key_same_frames(db, sky):
 
 
 def test_projection_agrees_with_astropy_wcs(db, sky):
-    maps = mj.simulate(db, 5, 16, protocol="camera", camera=CameraModel(**IDEAL), sky=sky, n_max=450)
+    maps = mj.simulate(db, 5, 16, protocol="camera", camera=IDEAL, sky=sky, n_max=450)
     xy, valid, truth = _np(maps)
     assert xy.shape == (16, 450, 2) and valid[:, 400:].sum() == 0  # n_max may exceed max_detections
     kind = np.asarray(maps.info["kind"])
@@ -182,8 +187,8 @@ def test_projection_agrees_with_astropy_wcs(db, sky):
 
 def test_radial_distortion(db, sky):
     k1 = 0.05
-    a = mj.simulate(db, 6, 16, protocol="camera", camera=CameraModel(**IDEAL), sky=sky, n_max=450)
-    b = mj.simulate(db, 6, 16, protocol="camera", camera=CameraModel(**IDEAL | dict(k1=k1)), sky=sky,
+    a = mj.simulate(db, 6, 16, protocol="camera", camera=IDEAL, sky=sky, n_max=450)
+    b = mj.simulate(db, 6, 16, protocol="camera", camera=IDEAL | dict(k1=k1), sky=sky,
                     n_max=450)
     for m in range(16):
         pa, pb = _points(a, m), _points(b, m)
@@ -199,9 +204,9 @@ def test_radial_distortion(db, sky):
 def test_detection_follows_the_logistic(db, sky):
     mag50, width = 7.0, 0.3
     n = 64
-    everything = mj.simulate(db, 7, n, protocol="camera", camera=CameraModel(**IDEAL), sky=sky)
+    everything = mj.simulate(db, 7, n, protocol="camera", camera=IDEAL, sky=sky)
     soft = mj.simulate(db, 7, n, protocol="camera", sky=sky,
-                       camera=CameraModel(**IDEAL | dict(detect_mag50=mag50, detect_width_mag=width)))
+                       camera=IDEAL | dict(detect_mag50=mag50, detect_width_mag=width))
     np.testing.assert_array_equal(np.asarray(everything.info["boresight"]),
                                   np.asarray(soft.info["boresight"]))
     edges = np.arange(5.5, 8.01, 0.25)
@@ -217,10 +222,10 @@ def test_detection_follows_the_logistic(db, sky):
 
 
 def test_colour_and_centroid_noise(db, sky):
-    base = CameraModel(**IDEAL)
+    base = IDEAL
     cc = -0.3
-    noisy = CameraModel(**IDEAL | dict(colour_coeff=cc, centroid_noise_px=0.2, centroid_ref_mag=5.0,
-                                       centroid_noise_min_px=0.05, centroid_noise_max_px=0.8))
+    noisy = IDEAL | dict(colour_coeff=cc, centroid_noise_px=0.2, centroid_ref_mag=5.0,
+                                       centroid_noise_min_px=0.05, centroid_noise_max_px=0.8)
     a = mj.simulate(db, 8, 64, protocol="camera", camera=base, sky=sky)
     b = mj.simulate(db, 8, 64, protocol="camera", camera=noisy, sky=sky)
     res, mags = [], []
@@ -304,14 +309,14 @@ def test_merged_blends_in_frames(db):
     c = np.asarray(db.unit_vectors, np.float64)[pick]
     c /= np.linalg.norm(c, axis=1, keepdims=True)
     e1, _ = tangent_basis(c)
-    f_px = CameraModel(**IDEAL).f_px
+    f_px = split_camera_fields(IDEAL)[0].focal
     step = 0.75 * 3.0 / f_px  # rad: neighbours 0.75 merge_px apart, the ends 1.5 merge_px
     uv = np.concatenate([c - step * e1, c, c + step * e1])
     uv /= np.linalg.norm(uv, axis=1, keepdims=True)
     mags = np.repeat([6.0, 5.0, 5.5], n)
     ids = np.concatenate([10_000_000 + np.arange(n), guide_ids[pick], 20_000_000 + np.arange(n)])
     chains = Catalog("chains", ids, uv, mags)
-    cam = CameraModel(**IDEAL | dict(merge_px=3.0, max_detections=64))
+    cam = IDEAL | dict(merge_px=3.0, max_detections=64)
     with pytest.warns(UserWarning):  # the sky lacks most guide stars
         maps = mj.simulate(db, 9, 16, protocol="camera", camera=cam, sky=chains)
     xy, valid, truth = _np(maps)
@@ -324,7 +329,7 @@ def test_merged_blends_in_frames(db):
 
 
 def test_false_detections_and_faint_stars(db, sky):
-    cam = CameraModel(**IDEAL | dict(detect_mag50=7.5, detect_width_mag=0.2, false_rate=6.0, merge_px=2.0))
+    cam = IDEAL | dict(detect_mag50=7.5, detect_width_mag=0.2, false_rate=6.0, merge_px=2.0)
     maps = mj.simulate(db, 10, 64, protocol="camera", camera=cam, sky=sky)
     xy, valid, truth = _np(maps)
     kind, mag = np.asarray(maps.info["kind"]), np.asarray(maps.info["mag_inst"])
@@ -345,13 +350,13 @@ def test_false_detections_and_faint_stars(db, sky):
 
 @pytest.mark.slow
 def test_identifier_solves_easy_frames(db, sky):
-    cam = CameraModel(width_px=W_PX, height_px=H_PX, fov_deg=FOV_DEG, detect_mag50=6.3,
-                      detect_width_mag=0.1, mag_noise=0.02, centroid_noise_px=0.05, centroid_ref_mag=5.0,
-                      centroid_noise_min_px=0.02, centroid_noise_max_px=0.2, false_rate=0.0, merge_px=2.0,
-                      max_detections=60)
-    maps = mj.simulate(db, 11, 16, protocol="camera", camera=cam, sky=sky)
-    res = mj.identify(db, maps.xy, maps.valid, mode="improved", optical_centre=(W_PX / 2, H_PX / 2),
-                      focal=cam.f_px, parity=maps.parity)
+    cam = mj.Camera(width_px=W_PX, height_px=H_PX, fov_deg=FOV_DEG)
+    det = Detector(detect_mag50=6.3, detect_width_mag=0.1, mag_noise=0.02, centroid_noise_px=0.05,
+                   centroid_ref_mag=5.0, centroid_noise_min_px=0.02, centroid_noise_max_px=0.2,
+                   false_rate=0.0, merge_px=2.0, max_detections=60)
+    maps = mj.simulate(db, 11, 16, protocol="camera", camera=cam, detector=det, sky=sky)
+    assert maps.camera.centre == (W_PX / 2, H_PX / 2) and maps.camera.focal == cam.focal
+    res = mj.identify(db, maps.xy, maps.valid, mode="improved", camera=maps.camera)
     m = mj.evaluate(res.labels, maps.truth, maps.valid)
     assert m["n_wrong"] == 0
     assert np.asarray(res.identified).mean() >= 0.8

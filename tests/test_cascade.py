@@ -14,19 +14,23 @@ import pytest
 
 import mvdt_jax as mj
 from mvdt_jax import reasons
+from mvdt_jax.batching import trace_count
 from mvdt_jax.cascade import (
     CascadeConfig,
     _stage1_batch,
     certify,
-    identify_cascade,
     stage1_sizes,
     stage2_bucket,
 )
-from mvdt_jax.identify import trace_count
 
 B, N = 16, 40
 CENTRE = (512.0, 512.0)
 CC = CascadeConfig(min_bucket=B)
+FULL = mj.MVDT.improved()
+
+
+def _with_stats(res):
+    return res, res.detail
 
 
 def _maps(db, seed):
@@ -43,15 +47,15 @@ def _maps(db, seed):
         idx = np.nonzero(valid[row])[0]
         valid[row, idx[keep:]] = False
         xy[row, idx[keep:]] = 0.0
-    return xy, valid, truth, m.parity
+    return xy, valid, truth, m.camera
 
 
 @pytest.fixture(scope="module")
 def runs(db12):
-    xy, valid, truth, parity = _maps(db12, 31)
-    kw = dict(parity=parity, optical_centre=CENTRE)
-    full = jax.device_get(mj.identify(db12, xy, valid, lam=None, mode="improved", **kw))
-    res, stats = identify_cascade(db12, xy, valid, cascade=CC, return_stats=True, **kw)
+    xy, valid, truth, camera = _maps(db12, 31)
+    kw = dict(camera=camera.told(focal=False))  # the optical centre, CENTRE
+    full = jax.device_get(mj.solve(FULL, db12, xy, valid, **kw))
+    res, stats = _with_stats(mj.solve(mj.Cascade(config=CC), db12, xy, valid, **kw))
     return dict(xy=xy, valid=valid, truth=truth, kw=kw, full=full, res=jax.device_get(res), stats=stats)
 
 
@@ -91,13 +95,13 @@ def test_nothing_certified_is_the_full_path(db12, runs):
     field; with the fast fit (the default) the labels, reasons and flags are, and the cameras to
     float32 rounding."""
     none = CascadeConfig(min_bucket=B, min_matches=999, fast_stage2=False)
-    res, st = identify_cascade(db12, runs["xy"], runs["valid"], cascade=none, return_stats=True, **runs["kw"])
+    res, st = _with_stats(mj.solve(mj.Cascade(config=none), db12, runs["xy"], runs["valid"], **runs["kw"]))
     assert not st.certified.any() and st.n_stage2 == B
     full = runs["full"]
-    for f in full._fields:
+    for f in full._fields[:-1]:  # all but detail (the cascade's stats)
         np.testing.assert_array_equal(np.asarray(getattr(res, f)), np.asarray(getattr(full, f)), err_msg=f)
-    fast = jax.device_get(identify_cascade(db12, runs["xy"], runs["valid"],
-                                           cascade=replace(none, fast_stage2=True), **runs["kw"]))
+    fast = jax.device_get(mj.solve(mj.Cascade(config=replace(none, fast_stage2=True)), db12, runs["xy"],
+                                   runs["valid"], **runs["kw"]))
     for f in ("labels", "n_matched", "identified", "attitude_ok", "reason", "ref_index", "score"):
         np.testing.assert_array_equal(getattr(fast, f), getattr(full, f), err_msg=f)
     ok = full.attitude_ok
@@ -109,9 +113,9 @@ def test_nothing_certified_is_the_full_path(db12, runs):
 
 @pytest.mark.slow
 def test_same_shape_second_call_does_not_recompile(db12, runs):
-    xy, valid, _, parity = _maps(db12, 32)
+    xy, valid, _, _ = _maps(db12, 32)
     before, stage1_before = trace_count(), _stage1_batch._cache_size()
-    res, st = identify_cascade(db12, xy, valid, cascade=CC, return_stats=True, **runs["kw"])
+    res, st = _with_stats(mj.solve(mj.Cascade(config=CC), db12, xy, valid, **runs["kw"]))
     jax.block_until_ready(res)
     assert trace_count() == before and _stage1_batch._cache_size() == stage1_before
     assert st.stage2_batch == B
@@ -120,7 +124,7 @@ def test_same_shape_second_call_does_not_recompile(db12, runs):
 @pytest.mark.slow
 def test_all_padding_batch(db12, runs):
     xy = np.zeros((B, N, 2), np.float32)
-    res, st = identify_cascade(db12, xy, np.zeros((B, N), bool), cascade=CC, return_stats=True, **runs["kw"])
+    res, st = _with_stats(mj.solve(mj.Cascade(config=CC), db12, xy, np.zeros((B, N), bool), **runs["kw"]))
     assert not st.certified.any()
     assert np.all(np.asarray(res.labels) == -1) and not np.asarray(res.identified).any()
 
@@ -129,8 +133,9 @@ def test_all_padding_batch(db12, runs):
 def test_certify_rejects_wrong_plate_scale(db12, runs):
     """A certified map whose given focal length is off by 10 % is no longer certified."""
     st = runs["stats"]
-    res1 = mj.identify(db12, runs["xy"], runs["valid"], lam=CC.stage1_lam, mode="improved",
-                       verify_top=CC.stage1_verify_top, refine_rounds=1, buckets=1, **runs["kw"])
+    stage1 = mj.MVDT.improved(CC.stage1_lam, verify_top=CC.stage1_verify_top, refine_rounds=1, buckets=1)
+    res1 = mj.solve(stage1,
+                    db12, runs["xy"], runs["valid"], **runs["kw"])
     ok = certify(db12, runs["xy"], runs["valid"], res1, CC, optical_centre=CENTRE)
     np.testing.assert_array_equal(ok, st.certified)
     f = np.asarray(res1.focal)
@@ -169,8 +174,8 @@ def test_stage1_buckets_do_not_change_labels(db12, runs):
     assert len({int(np.searchsorted(stage1_sizes(N, 4), k)) for k in sizes}) >= 2  # several paddings
     cc4 = CascadeConfig(min_bucket=B, stage1_chunk=4)
     xy, valid, kw = runs["xy"], runs["valid"], runs["kw"]
-    ladder, st = identify_cascade(db12, xy, valid, cascade=cc4, return_stats=True, **kw)
-    one = identify_cascade(db12, xy, valid, cascade=replace(cc4, stage1_buckets=1), **kw)
+    ladder, st = _with_stats(mj.solve(mj.Cascade(config=cc4), db12, xy, valid, **kw))
+    one = mj.solve(mj.Cascade(config=replace(cc4, stage1_buckets=1)), db12, xy, valid, **kw)
     np.testing.assert_array_equal(st.certified, runs["stats"].certified)
     np.testing.assert_array_equal(np.asarray(ladder.labels), np.asarray(one.labels))
     np.testing.assert_array_equal(np.asarray(ladder.labels), runs["res"].labels)
@@ -183,9 +188,9 @@ def test_stage1_buckets_do_not_change_labels(db12, runs):
 def test_auto_parity_matches_the_full_path(db12, runs):
     """parity="auto": stage 1 runs both parities and keeps the better, as identify does; every map's labels
     equal the full path's with auto, and these physical frames are not reported mirrored."""
-    kw = dict(runs["kw"], parity="auto")
-    res = identify_cascade(db12, runs["xy"], runs["valid"], cascade=CC, **kw)
-    full = mj.identify(db12, runs["xy"], runs["valid"], lam=None, mode="improved", **kw)
+    kw = dict(camera=replace(runs["kw"]["camera"], parity="auto"))
+    res = mj.solve(mj.Cascade(config=CC), db12, runs["xy"], runs["valid"], **kw)
+    full = mj.solve(FULL, db12, runs["xy"], runs["valid"], **kw)
     np.testing.assert_array_equal(np.asarray(res.labels), np.asarray(full.labels))
     assert not np.asarray(res.mirrored)[np.asarray(res.identified)].any()
 
@@ -203,11 +208,12 @@ def test_config_validation():
 
 @pytest.mark.slow
 def test_zero_maps_and_single_map(db12, runs):
-    with pytest.raises(ValueError):
-        identify_cascade(db12, runs["xy"], runs["valid"], mode="faithful")
-    empty = identify_cascade(db12, np.zeros((0, N, 2), np.float32), np.zeros((0, N), bool), **runs["kw"])
+    with pytest.raises(ValueError, match="improved"):
+        mj.Cascade(mj.MVDT.faithful())
+    empty = mj.solve(mj.Cascade(), db12, np.zeros((0, N, 2), np.float32), np.zeros((0, N), bool),
+                     **runs["kw"])
     assert empty.labels.shape == (0, N)
-    one = identify_cascade(db12, runs["xy"][0], runs["valid"][0], **runs["kw"])
+    one = mj.solve(mj.Cascade(), db12, runs["xy"][0], runs["valid"][0], **runs["kw"])
     assert one.labels.shape == (N,)
     np.testing.assert_array_equal(np.asarray(one.labels), runs["full"].labels[0])
 
@@ -221,20 +227,21 @@ def test_one_frame_calls(db12, runs):
     none = replace(CC, min_matches=999)  # nothing certified: the frame runs the full path on itself
     # a certified frame; the same frame undecided (identified by the full path); a 3-point frame
     for i, cc, certified in ((cert_i, CC, True), (cert_i, none, False), (B - 1, CC, False)):
-        one, s1 = identify_cascade(db12, runs["xy"][i], runs["valid"][i], cascade=cc, return_stats=True,
-                                   **runs["kw"])
+        one, s1 = _with_stats(mj.solve(mj.Cascade(config=cc), db12, runs["xy"][i], runs["valid"][i],
+                                       **runs["kw"]))
         assert s1.certified.tolist() == [certified] and s1.n_stage2 == int(not certified)
         assert one.labels.shape == (N,) and np.ndim(one.identified) == 0
         for f in ("labels", "n_matched", "identified", "reason"):
             np.testing.assert_array_equal(np.asarray(getattr(one, f)), getattr(full, f)[i], err_msg=f)
-    batch1 = identify_cascade(db12, runs["xy"][cert_i:cert_i + 1], runs["valid"][cert_i:cert_i + 1],
-                              cascade=CC, **runs["kw"])
+    batch1 = mj.solve(mj.Cascade(config=CC), db12, runs["xy"][cert_i:cert_i + 1],
+                      runs["valid"][cert_i:cert_i + 1], **runs["kw"])
     assert batch1.labels.shape == (1, N) and np.asarray(batch1.identified).shape == (1,)
     np.testing.assert_array_equal(np.asarray(batch1.labels[0]), full.labels[cert_i])
 
 
 def _relabel_argmin(xy, valid, att, db, cfg):
-    """The mutual-nearest relabel written with argmin over ``[N, F]`` (identify.relabel's earlier form)."""
+    """The mutual-nearest relabel written with argmin over ``[N, F]`` (an independent form of
+    :func:`mvdt_jax.mvdt.relabel`)."""
     import jax.numpy as jnp
 
     from mvdt_jax.attitude import project_catalog
@@ -254,25 +261,22 @@ def _relabel_argmin(xy, valid, att, db, cfg):
 
 
 @pytest.mark.slow
-def test_relabel_near_is_identify_relabel(db12, runs):
-    """identify.relabel (per-coordinate distances, min-based argmins) labels as the argmin form does,
+def test_relabel_near_is_the_argmin_relabel(db12, runs):
+    """mvdt.relabel (per-coordinate distances, min-based argmins) labels as the argmin form does,
     and relabel_near's first output is relabel."""
-    import importlib
-    from dataclasses import replace
-
+    from mvdt_jax import mvdt
     from mvdt_jax.cascade import _id_lookup
 
-    ident = importlib.import_module("mvdt_jax.identify")
-    cfg = replace(ident.make_config(None, "improved"), known_centre=True)
+    cfg = replace(FULL.config, known_centre=True)
     lut = np.asarray(_id_lookup(db12))
     xy, valid, truth = runs["xy"][:8], runs["valid"][:8], runs["truth"][:8]
     lab = np.where(truth >= 0, lut[np.maximum(truth, 0)], -1)
     centre = np.asarray(CENTRE, np.float32)
 
     def both(x, v, lb):
-        att = ident._fit(x, lb, centre, db12, cfg)
-        return (_relabel_argmin(x, v, att, db12, cfg), ident.relabel(x, v, att, db12, cfg),
-                ident.relabel_near(x, v, att, db12, cfg)[0])
+        att = mvdt.fit_camera(x, lb, centre, db12, cfg)
+        return (_relabel_argmin(x, v, att, db12, cfg), mvdt.relabel(x, v, att, db12, cfg),
+                mvdt.relabel_near(x, v, att, db12, cfg)[0])
 
     a, b, c = jax.jit(jax.vmap(both))(xy, valid, lab)
     np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -1,4 +1,4 @@
-"""The frame pipeline (mvdt_jax.solve) and the CLI on images: synthetic star images with known truth,
+"""The frame pipeline (mvdt_jax.frames) and the CLI on images: synthetic star images with known truth,
 many files at once, WCS and centroid outputs, bad input, the chance test, the catalog depth rule; and,
 where ../shared is present, the real development frames."""
 
@@ -13,20 +13,16 @@ from astropy.io import fits
 from astropy.wcs import WCS
 
 import mvdt_jax as mj
-from mvdt_jax import cli
-from mvdt_jax.identify import trace_count
-from mvdt_jax.solve import (
-    Camera,
-    Frame,
-    SolveError,
-    Solver,
+from mvdt_jax import Camera, CameraError, Frame, FrameError, Solver, cli
+from mvdt_jax.batching import trace_count
+from mvdt_jax.depth import (
+    DepthError,
     auto_mag_limit,
     check_mag_limit,
     choose_mag_limit,
-    coincidence_probability,
     recommended_mag_limit,
-    solve_frames,
 )
+from mvdt_jax.frames import coincidence_probability
 
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real_frames"
 W_PX, H_PX = 512, 384
@@ -157,8 +153,8 @@ def test_solver_compiles_once_and_equals_the_batch(db12, star_images):
     for path, _, _ in star_images:
         c = extract_centroids(read_image(path))
         frames.append(Frame(np.arange(len(c.flux)).astype(str), c.xy_px, c.flux, str(path)))
-    cam = Camera(12.0, W_PX, H_PX)
-    batch = solve_frames(frames, cam, catalog="contest2019", capacity=32)
+    cam = Camera(width_px=W_PX, height_px=H_PX, fov_deg=12.0)
+    batch = Solver(cam, catalog="contest2019", capacity=32).solve_many(frames)
     solver = Solver(cam, catalog="contest2019", capacity=32)
     first = solver.solve(frames[0].xy_px, flux=frames[0].flux)
     n = trace_count()
@@ -170,7 +166,7 @@ def test_solver_compiles_once_and_equals_the_batch(db12, star_images):
     np.testing.assert_array_equal(first.labels, again[0].labels)
     # more points than the capacity: the brightest kept when fluxes are given, an error otherwise
     many = np.concatenate([frames[0].xy_px] * 3)
-    with pytest.raises(SolveError, match="capacity"):
+    with pytest.raises(FrameError, match="capacity"):
         Solver(cam, catalog="contest2019", capacity=8).solve(many)
     small = Solver(cam, catalog="contest2019", capacity=8).solve(many, flux=np.arange(len(many)) + 1.0)
     assert small.summary["n_points"] == 8
@@ -178,29 +174,31 @@ def test_solver_compiles_once_and_equals_the_batch(db12, star_images):
 
 @pytest.mark.slow
 def test_too_few_points_and_empty_frames(db12):
-    cam = Camera(12.0, W_PX, H_PX)
-    sols = solve_frames([Frame(np.array(["a", "b", "c"]), np.array([[10.0, 10], [100, 50], [300, 200]])),
-                         Frame(np.array([], str), np.zeros((0, 2)))], cam, catalog="contest2019")
+    cam = Camera(width_px=W_PX, height_px=H_PX, fov_deg=12.0)
+    sols = Solver(cam, catalog="contest2019").solve_many(
+        [Frame(np.array(["a", "b", "c"]), np.array([[10.0, 10], [100, 50], [300, 200]])),
+         Frame(np.array([], str), np.zeros((0, 2)))])
     for s in sols:
         assert not s.summary["identified"] and s.att is None and s.wcs is None
         assert "not identified" in s.summary["message"]
+    assert "at least 4" in sols[0].summary["message"] and "no stars found" in sols[1].summary["message"]
 
 
 def test_camera_and_depth_options():
     for bad in (dict(fov_deg=-1, width_px=10, height_px=10), dict(fov_deg=12, width_px=0, height_px=10),
                 dict(fov_deg=12, width_px=10, height_px=10, parity="flipped"),
                 dict(fov_deg=12, width_px=10, height_px=10, centre_px=(1.0, np.nan))):
-        with pytest.raises(SolveError):
-            Camera(**bad).validate()
-    cam = Camera(11.4, 1024, 768)
-    assert cam.optical_centre_px == (511.5, 383.5)
-    assert abs(cam.focal_px - 512 / np.tan(np.radians(5.7))) < 1e-9
+        with pytest.raises(CameraError):
+            Camera(**bad)
+    cam = Camera(width_px=1024, height_px=768, fov_deg=11.4)
+    assert cam.centre == (511.5, 383.5)
+    assert abs(cam.focal - 512 / np.tan(np.radians(5.7))) < 1e-9
     depths = [auto_mag_limit(n, cam) for n in (1, 15, 40, 60, 5000)]
     assert depths == sorted(depths) and depths[0] == 6.0 and depths[-1] == 8.0
     assert auto_mag_limit(59, cam) == 7.5  # the ESA frames: the depth that solves them
-    with pytest.raises(SolveError, match="fixed depth"):
+    with pytest.raises(DepthError, match="fixed depth"):
         check_mag_limit("contest2019", 7.0)
-    with pytest.raises(SolveError):
+    with pytest.raises(DepthError):
         check_mag_limit("hipparcos", 40)
     assert check_mag_limit("hipparcos", "auto") is None
 
@@ -213,23 +211,26 @@ def test_preset_depth_is_taken_for_a_preset_camera(tmp_path):
     doc = {"cameras": {"cam_a": {"width_px": 1024, "height_px": 768, "fov_deg": 11.4, "mag_limit": 6.75}}}
     path = tmp_path / "rec.json"
     path.write_text(json.dumps(doc))
-    assert recommended_mag_limit(Camera(11.4, 1024, 768), path) == (6.75, "cam_a")
-    assert recommended_mag_limit(Camera(11.6, 1024, 768), path) == (6.75, "cam_a")  # 1.75 % off
-    assert recommended_mag_limit(Camera(11.7, 1024, 768), path) is None
-    assert recommended_mag_limit(Camera(11.4, 1024, 1024), path) is None
-    assert recommended_mag_limit(Camera(11.4, 1024, 768), tmp_path / "missing.json") is None
-    # the committed file: every preset it names is a camera of conf/camera/, and is found again
-    from mvdt_jax.camera_sim import camera_presets, load_camera_preset
-    from mvdt_jax.solve import RECOMMENDED_DEPTH_FILE
+    def cam(fov, h=768):
+        return Camera(width_px=1024, height_px=h, fov_deg=fov)
 
-    if RECOMMENDED_DEPTH_FILE.is_file():
-        for name, r in json.loads(RECOMMENDED_DEPTH_FILE.read_text())["cameras"].items():
-            assert name in camera_presets()
-            pre = load_camera_preset(name)
-            cam = Camera(pre.fov_deg, pre.width_px, pre.height_px)
-            assert (r["width_px"], r["height_px"], r["fov_deg"]) == (pre.width_px, pre.height_px, pre.fov_deg)
-            assert choose_mag_limit(10, cam) == (r["mag_limit"], f"preset {name}")
-    odd = Camera(9.3, 800, 600)
+    assert recommended_mag_limit(cam(11.4), path) == (6.75, "cam_a")
+    assert recommended_mag_limit(cam(11.6), path) == (6.75, "cam_a")  # 1.75 % off
+    assert recommended_mag_limit(cam(11.7), path) is None
+    assert recommended_mag_limit(cam(11.4, h=1024), path) is None
+    assert recommended_mag_limit(cam(11.4), tmp_path / "missing.json") is None
+    # the package's file: every preset it names is a camera preset, and is found again
+    from importlib import resources
+
+    from mvdt_jax.camera_sim import camera_presets, load_camera_preset
+
+    text = resources.files("mvdt_jax.data").joinpath("recommended_depth.json").read_text()
+    for name, r in json.loads(text)["cameras"].items():
+        assert name in camera_presets()
+        cam, _, _ = load_camera_preset(name)
+        assert (r["width_px"], r["height_px"], r["fov_deg"]) == (cam.width_px, cam.height_px, cam.fov_deg)
+        assert choose_mag_limit(10, cam) == (r["mag_limit"], f"preset {name}")
+    odd = Camera(width_px=800, height_px=600, fov_deg=9.3)
     assert choose_mag_limit(30, odd) == (auto_mag_limit(30, odd), "auto")
 
 
@@ -247,10 +248,10 @@ def test_coincidence_probability():
 def test_random_point_sets_are_not_identified():
     """Random points in a frame, solved as real frames are (deep catalog, improved mode): none accepted."""
     rng = np.random.default_rng(3)
-    cam = Camera(11.4, 1024, 768)
+    cam = Camera(width_px=1024, height_px=768, fov_deg=11.4)
     frames = [Frame(np.arange(n).astype(str), rng.uniform([0, 0], [1023, 767], (n, 2)))
               for n in (20, 40, 60) * 4]
-    sols = solve_frames(frames, cam, catalog="hipparcos", mag_limit=7.5, capacity=64)
+    sols = Solver(cam, catalog="hipparcos", mag_limit=7.5, capacity=64).solve_many(frames)
     assert not any(s.summary["identified"] for s in sols)
     assert all((s.labels == -1).all() for s in sols)
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import mvdt_jax as mj
-from mvdt_jax.identify import trace_count
+from mvdt_jax.batching import trace_count
 from mvdt_jax.numpy_reference import identify_map_numpy
 
 
@@ -23,7 +23,7 @@ def _np(res):
 
 
 def test_jax_matches_numpy_loops(small_db, small_maps):
-    res = _np(mj.identify(small_db, small_maps.xy, small_maps.valid, matcher="brute"))
+    res = _np(mj.solve(mj.MVDT.of(matcher="brute"), small_db, small_maps.xy, small_maps.valid))
     xy, valid = np.asarray(small_maps.xy), np.asarray(small_maps.valid)
     for b in range(small_maps.n_maps):
         ref = identify_map_numpy(small_db, xy[b], valid[b])
@@ -36,7 +36,7 @@ def test_jax_matches_numpy_loops(small_db, small_maps):
 
 def test_svst_matches_numpy_loops(small_db, small_maps):
     xy, valid = np.asarray(small_maps.xy), np.asarray(small_maps.valid)
-    res = _np(mj.identify(small_db, xy, valid, config=mj.SVST_SI, matcher="brute", key=7))
+    res = _np(mj.solve(mj.SVST.with_options(matcher="brute"), small_db, xy, valid, key=7))
     for b in range(small_maps.n_maps):
         ref = identify_map_numpy(small_db, xy[b], valid[b], refs=[int(res.ref_index[b])], views=1,
                                  triangles=1)
@@ -45,8 +45,8 @@ def test_svst_matches_numpy_loops(small_db, small_maps):
 
 @pytest.mark.slow
 def test_brute_force_equals_window(db12, maps12):
-    a = _np(mj.identify(db12, maps12.xy, maps12.valid, matcher="brute"))
-    b = _np(mj.identify(db12, maps12.xy, maps12.valid, matcher="window", window=128))
+    a = _np(mj.solve(mj.MVDT.of(matcher="brute"), db12, maps12.xy, maps12.valid))
+    b = _np(mj.solve(mj.MVDT.of(matcher="window", window=128), db12, maps12.xy, maps12.valid))
     np.testing.assert_array_equal(a.labels, b.labels)
     np.testing.assert_array_equal(a.ref_star, b.ref_star)
     assert np.all(a.window_certified == 1.0)
@@ -77,16 +77,13 @@ def test_mirrored_input_with_parity(db12, maps12):
     base = _np(mj.identify(db12, maps12.xy, maps12.valid))
     assert not base.mirrored.any()
     mirrored = np.asarray(maps12.xy) * np.array([1, -1], np.float32)
-    res = _np(mj.identify(db12, mirrored, maps12.valid, parity="mirrored"))
+    res = _np(mj.identify(db12, mirrored, maps12.valid, camera=mj.Camera(parity="mirrored")))
     np.testing.assert_array_equal(res.labels, base.labels)
     assert res.mirrored.all()
     bad = mj.evaluate(mj.identify(db12, mirrored, maps12.valid).labels, maps12.truth, maps12.valid)
     assert bad["star_accuracy"] < 0.5  # the parity trap: a mirror image labels almost nothing
-    with pytest.warns(FutureWarning, match="y_down"):
-        old = _np(mj.identify(db12, mirrored, maps12.valid, y_down=True))
-    np.testing.assert_array_equal(old.labels, base.labels)
     with pytest.raises(ValueError, match="parity"):
-        mj.identify(db12, mirrored, maps12.valid, parity="flipped")
+        mj.identify(db12, mirrored, maps12.valid, camera=mj.Camera(parity="flipped"))
 
 
 @pytest.mark.slow
@@ -97,7 +94,8 @@ def test_auto_parity_keeps_the_verified_one(db12):
     both = np.concatenate([xy, mirrored])
     valid = np.concatenate([np.asarray(maps.valid)] * 2)
     truth = np.concatenate([np.asarray(maps.truth)] * 2)
-    res = _np(mj.identify(db12, both, valid, mode="improved", parity="auto", optical_centre=(512, 512)))
+    res = _np(mj.identify(db12, both, valid, mode="improved",
+                          camera=mj.Camera(parity="auto", centre_px=(512, 512))))
     ok = res.identified
     assert ok.mean() >= 0.9
     np.testing.assert_array_equal(res.mirrored[ok], np.repeat([False, True], 8)[ok])
@@ -207,7 +205,7 @@ def test_nan_in_padding_is_fine(db12, maps12):
                                 dict(matcher="kd"), dict(window=0), dict(views=3)])
 def test_bad_options(db12, kw):
     with pytest.raises(ValueError):
-        mj.identify(db12, np.zeros((5, 2), np.float32), **kw)
+        mj.solve(mj.MVDT.of(**kw), db12, np.zeros((5, 2), np.float32))
 
 
 def test_labels_dtype_and_jax_input(db12, maps12):
@@ -218,8 +216,8 @@ def test_labels_dtype_and_jax_input(db12, maps12):
 @pytest.mark.slow
 def test_strip_verification_equals_full(db12):
     maps = mj.simulate(db12, 9, n_maps=32, sigma=2, phi=1, n_max=72)
-    a = _np(mj.identify(db12, maps.xy, maps.valid, strip=0))
-    b = _np(mj.identify(db12, maps.xy, maps.valid, strip=8))
+    a = _np(mj.solve(mj.MVDT.of(strip=0), db12, maps.xy, maps.valid))
+    b = _np(mj.solve(mj.MVDT.of(strip=8), db12, maps.xy, maps.valid))
     assert np.all(b.strip_certified) and np.all(a.strip_certified)
     np.testing.assert_array_equal(a.labels, b.labels)
 
@@ -228,16 +226,15 @@ def test_strip_verification_equals_full(db12):
 def test_top_smallest_picks_what_top_k_picks(n):
     """The successive-minima picks of the window searches equal ``lax.top_k`` of the negated distances,
     ties (lower column first) and +inf entries (invalid guide stars, too few finite ones) included."""
-    import importlib
+    from mvdt_jax.mvdt import top_smallest
 
-    ident = importlib.import_module("mvdt_jax.identify")
     rng = np.random.default_rng(n)
     d = rng.integers(0, 6, size=(64, 40)).astype(np.float32) / 4  # many ties
     d[rng.random(d.shape) < 0.3] = np.inf
     d[0] = np.inf  # a row with no finite entry
     d[1, 2:] = np.inf  # fewer finite entries than picks
     d = jnp.asarray(d)
-    s, j = jax.jit(ident._top_smallest, static_argnums=1)(d, n)
+    s, j = jax.jit(top_smallest, static_argnums=1)(d, n)
     neg, j_ref = jax.lax.top_k(-d, n)
     np.testing.assert_array_equal(np.asarray(j), np.asarray(j_ref))
     np.testing.assert_array_equal(np.asarray(s), -np.asarray(neg))
@@ -248,7 +245,7 @@ def test_top_smallest_picks_what_top_k_picks(n):
 def test_few_references_are_the_stable_argsort_picks(rule):
     """select_references picks fewer than TOP_K_FROM references by successive minima: the first n of
     a stable argsort of the score (ties by index; invalid points last), for either rule."""
-    from mvdt_jax.identify import select_references
+    from mvdt_jax.mvdt import select_references
 
     rng = np.random.default_rng(11)
     xy = rng.integers(-3, 4, size=(16, 2)).astype(np.float32)  # integer grid: tied distances

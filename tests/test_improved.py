@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import mvdt_jax as mj
-from mvdt_jax.identify import IMPROVED
+from mvdt_jax.config import IMPROVED
 
 
 def _np(res):
@@ -25,7 +25,7 @@ def test_improved_beats_faithful_with_false_and_missing_stars(db12, noisy):
 
 
 def test_improved_labels_are_one_to_one(db12, noisy):
-    lab = _np(mj.identify(db12, noisy.xy, noisy.valid, mode="improved", lam=10)).labels
+    lab = _np(mj.identify(db12, noisy.xy, noisy.valid, lam=10, mode="improved")).labels
     for row in lab:
         ids = row[row >= 0]
         assert len(ids) == len(set(ids))
@@ -110,8 +110,8 @@ def switched(db12, switch_maps):
     def run(**off):
         key = tuple(sorted(off.items()))
         if key not in done:
-            done[key] = _np(mj.identify(db12, switch_maps[0], switch_maps[1], lam=SWITCH_LAM, mode="improved",
-                                        **off))
+            ident = mj.MVDT.improved(SWITCH_LAM, **off)
+            done[key] = _np(mj.solve(ident, db12, switch_maps[0], switch_maps[1]))
         return done[key]
     return run
 
@@ -229,7 +229,7 @@ def test_each_switch_can_be_turned_off(switch_maps, switch_base, switched, switc
 @pytest.mark.slow
 def test_sensor_attitude_and_scale_are_recovered(db12):
     maps = mj.simulate(db12, 4, n_maps=24, protocol="sensor", noise_px=0.3, width_px=1024)
-    res = _np(mj.identify(db12, maps.xy, maps.valid, mode="improved", optical_centre=(512, 512)))
+    res = _np(mj.identify(db12, maps.xy, maps.valid, mode="improved", camera=mj.Camera(centre_px=(512, 512))))
     ok = res.identified
     assert ok.mean() >= 0.9
     bore = np.asarray(maps.info["boresight"], dtype=np.float64)
@@ -285,7 +285,7 @@ def test_skip_views_identify_a_reference_whose_nearest_neighbour_is_missing(cont
     truth = np.stack([contest.ids[i[keep]] for i in idx])
     solved = {}
     for skip in (False, True):
-        lab = np.asarray(mj.identify(db12, pts, mode="improved", skip=skip).labels)
+        lab = np.asarray(mj.solve(mj.MVDT.of(mode="improved", skip=skip), db12, pts).labels)
         solved[skip] = np.all(lab == truth, axis=1).mean()
     assert solved[True] >= 0.95 and solved[False] <= 0.6
 
@@ -294,4 +294,4 @@ def test_skip_views_identify_a_reference_whose_nearest_neighbour_is_missing(cont
 def test_bad_focal_is_a_clear_error(db12, focal):
     xy = np.zeros((2, 8, 2), np.float32)
     with pytest.raises(ValueError, match="focal"):
-        mj.identify(db12, xy, mode="improved", focal=focal)
+        mj.identify(db12, xy, mode="improved", camera=mj.Camera(focal_px=focal))

@@ -1,20 +1,23 @@
 """Parity checked against something we did not write: frames made with astropy's WCS.
 
-A sky image with north up has east on the LEFT (SPEC "Parity"). The frames here are catalog stars put
+A sky image with north up has east on the LEFT (docs/ALGORITHM.md §3.1). The frames here are catalog stars put
 through an astropy TAN WCS with exactly that orientation (then rolled), in 0-based (column, row) pixel
 coordinates with rows growing downwards, as an image library reads a camera image. No code of ours made
 them, so a convention shared by our simulator and our identifier cannot make this test pass: the
 identifier must solve them with its defaults, and must never present their mirror images as solved.
 """
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from astropy.wcs import WCS
 
 import mvdt_jax as mj
-from mvdt_jax.solve import Camera, Frame, solve_frames
+from mvdt_jax import Camera, Frame, Solver
 
 W_PX, H_PX, FOV_DEG = 1024, 768, 14.0
+CAMERA = Camera(width_px=W_PX, height_px=H_PX, fov_deg=FOV_DEG)  # the optical centre at the frame centre
 F_PX = (W_PX / 2) / np.tan(np.radians(FOV_DEG / 2))
 
 
@@ -81,8 +84,8 @@ def test_astropy_frames_identify_with_defaults(frames):
 @pytest.mark.slow
 def test_astropy_frames_attitude_and_wcs_agree_with_astropy(frames):
     cat, db, fr = frames
-    sols = solve_frames([Frame(np.arange(len(p)).astype(str), p) for p, _, _ in fr],
-                        Camera(FOV_DEG, W_PX, H_PX), catalog="contest2019")
+    sols = Solver(CAMERA, catalog="contest2019").solve_many(
+        [Frame(np.arange(len(p)).astype(str), p) for p, _, _ in fr])
     corners = np.array([[0, 0], [W_PX - 1, 0], [0, H_PX - 1], [W_PX - 1, H_PX - 1]], float)
     for sol, (_, ids, w) in zip(sols, fr, strict=True):
         s = sol.summary
@@ -106,16 +109,15 @@ def test_mirrored_astropy_frames_are_never_solved_as_physical(frames):
     cat, db, fr = frames
     mirrored = [(np.stack([W_PX - 1 - p[:, 0], p[:, 1]], axis=1), ids, w) for p, ids, w in fr]
     xy, valid, truth = _pad(mirrored)
-    res = mj.identify(db, xy, valid, mode="improved", optical_centre=((W_PX - 1) / 2, (H_PX - 1) / 2))
+    res = mj.identify(db, xy, valid, mode="improved", camera=CAMERA.told(focal=False))
     assert not np.asarray(res.identified).any()
     assert not (np.asarray(res.labels) >= 0).any()
-    sols = solve_frames([Frame(np.arange(len(p)).astype(str), p) for p, _, _ in mirrored],
-                        Camera(FOV_DEG, W_PX, H_PX), catalog="contest2019")
+    frames = [Frame(np.arange(len(p)).astype(str), p) for p, _, _ in mirrored]
+    sols = Solver(CAMERA, catalog="contest2019").solve_many(frames)
     assert not any(s.summary["identified"] for s in sols)
     assert all(s.att is None and s.wcs is None for s in sols)
     # asked to, auto parity finds them -- and says they are mirror images, with det CD < 0
-    sols = solve_frames([Frame(np.arange(len(p)).astype(str), p) for p, _, _ in mirrored],
-                        Camera(FOV_DEG, W_PX, H_PX, parity="auto"), catalog="contest2019")
+    sols = Solver(replace(CAMERA, parity="auto"), catalog="contest2019").solve_many(frames)
     for s, (_, ids, _) in zip(sols, mirrored, strict=True):
         assert s.summary["identified"] and s.summary["mirrored"] and s.summary["attitude"]["mirrored"]
         lab = s.labels >= 0

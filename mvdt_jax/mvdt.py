@@ -1,33 +1,30 @@
-"""MVDT-SI identification (paper Section 4.5): references, double-triangle matching, box verification.
+"""MVDT-SI on one map (paper Section 4.5): references, double-triangle matching, box verification,
+and improved mode's camera fit, relabelling and rejection. Every function here is a fixed-shape program
+for ONE map, jittable and vmappable; :mod:`mvdt_jax.batching` runs them over padded batches.
 
-One map is identified by :func:`_identify_one` (fixed shapes: ``N`` points, ``R`` references,
-``V`` views, so ``Q = R * V`` hypotheses); a batch runs it under ``vmap`` inside ``lax.map`` chunks,
-compiled once per ``(B, N)`` and configuration; with size buckets (:func:`_map_chunks`) each chunk
-runs the copy compiled for the smallest padding that holds its maps' valid points.
+Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, translation), with ``N``
+points, ``R`` references and ``V`` views, so ``Q = R * V`` hypotheses:
 
-Pipeline for one map, ``xy [N, 2]`` (right-handed plane; any scale, rotation, translation):
 1. 4 nearest valid neighbours of every reference ``[R, 4]`` (step 2 chooses the references).
-2. references ``[R]``: all valid points (``lam=None`` or ``N <= lam``) or ``lam`` of them chosen at
-   random (faithful) / nearest the centroid first (``reference="centre"``) / brightest first
-   (``reference="brightest"``, with ``identify(..., flux=...)``).
-3. features ``[R, V, 12]``: view 1 uses (M0, M1, M2, M3), view 2 (M0, M2, M3, M4).
+2. references ``[R]`` (:func:`select_references`): all valid points (``lam=None`` or ``N <= lam``) or
+   ``lam`` of them chosen at random (faithful) / nearest the centroid first (``reference="centre"``) /
+   brightest first (``reference="brightest"``, with a flux).
+3. features ``[R, V, 12]`` (:func:`view_features`): view 1 uses (M0, M1, M2, M3), view 2 (M0, M2, M3, M4).
 4. matching ``[Q]``: ``s = min_k sum_c |F_c - H_kc|`` (eq. 6, angles in radians) by exact brute
-   force over all ``K`` or in a window of the ``W`` guide stars whose edge-length sum (eq. 8) is
-   nearest; since ``sum|dl| >= |sum dl|`` the window answer is certified exact when the sums just
-   outside it differ from the query by at least the best ``s`` (``window_certified``).
-5. verification ``[Q, N]``: the map standardised about (M0, Mj) is laid on guide star k's
-   standardised neighbourhood; a point inside a ``box x box`` square centred on a guide neighbour
+   force over all ``K`` (:func:`match_brute`) or in a window of the ``W`` guide stars whose edge-length
+   sum (eq. 8) is nearest (:func:`match_window`); since ``sum|dl| >= |sum dl|`` the window answer is
+   certified exact when the sums just outside it differ from the query by at least the best ``s``
+   (``window_certified``).
+5. verification ``[Q, N]`` (:func:`verify`): the map standardised about (M0, Mj) is laid on guide star
+   k's standardised neighbourhood; a point inside a ``box x box`` square centred on a guide neighbour
    takes its id (several: the brightest), else -1; ``r`` = points labelled. Each point binary-searches
    the X-sorted neighbours and tests a strip of ``strip`` of them (certified: ``strip_certified``).
-6. the hypothesis with the largest ``r`` wins (ties: smallest ``s``).
+6. the hypothesis with the largest ``r`` wins (ties: smallest ``s``): :func:`hypotheses` runs 1-6.
+7. :func:`finish`: the camera fitted to the winner's labels (:func:`fit_camera`), improved mode's
+   relabel rounds (:func:`relabel`) and rejection, and the :class:`~mvdt_jax.Solution` of the map.
 """
 
 from __future__ import annotations
-
-import math
-from dataclasses import replace
-from functools import partial
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -35,19 +32,7 @@ import numpy as np
 
 from . import reasons
 from .attitude import fit_attitude_one, project_catalog
-from .batching import on_devices, prepare_batch, sort_into_chunks, unsort_chunks, uses_keys
-from .config import (  # noqa: F401  (re-exported: the public names of the configuration)
-    IMPROVED,
-    MATCHERS,
-    MODES,
-    REFERENCE_RULES,
-    RUN_DEFAULTS,
-    SVST_SI,
-    MVDTConfig,
-    RunOptions,
-    make_config,
-    split_options,
-)
+from .config import MVDTConfig
 from .database import GuideDatabase
 from .features import (
     EDGE_COLUMNS,
@@ -58,78 +43,13 @@ from .features import (
     smallest_k,
 )
 from .geometry import sky_cell_jnp, standardise_jnp
-from .parity import MIRROR_FLIP, PARITIES, choose_parity, mark_mirrored, resolve_parity  # noqa: F401
-from .points import as_batch, check_points, pad_batch, trim_batch  # noqa: F401
+from .result import Solution
 
 BRUTE_BLOCK = 512  # guide stars per block of the brute-force scan (bounds memory)
 # the camera fit frees the optical centre only with this many labelled stars: with fewer (a first fit
 # from a hypothesis' few labels) the centre is so weakly determined that float rounding alone moved
 # fits by 100s of arcsec and flipped improved mode's accept/reject in some maps (docs/ALGORITHM.md §9)
 FIT_CENTRE_MIN_MATCHES = 8
-BUCKET_MIN_CHUNKS = 2  # size buckets are used when a device's batch has this many chunks per bucket,
-BUCKET_MIN_MAPS = 128  # or this many maps and a chunk per bucket (improved mode's 64-map chunks: the
-# sweep's 250-map batches on 2 devices; the chunk rule alone bucketed them only from 512 maps)
-
-SUB_CHUNK_FROM = 32  # size buckets above this padding run their hypotheses in sub-chunks
-SUB_CHUNK_AREA = 4 * 64 * 64  # of this many maps * padding^2 (hypothesis_sub_chunk)
-
-_trace_count = 0
-
-
-def trace_count() -> int:
-    """How many times the batched identification kernel has been traced (compiled) so far."""
-    return _trace_count
-
-
-class Identification(NamedTuple):
-    """Result of :func:`identify` (``B`` maps, ``N`` points; a single map drops the ``B`` axis).
-
-    labels ``[B, N] int32``: catalog id of each point, ``-1`` = none (always -1 on padding);
-    n_matched ``[B] int32``: r, the points the winning hypothesis labelled;
-    score ``[B] float32``: s, the winning hypothesis' feature distance (inf when none);
-    ref_index ``[B] int32``: observed index of the winning reference M0 (-1 when none);
-    ref_view ``[B] int32``: its view (1 or 2; 0 when none);
-    ref_star ``[B] int32``: catalog id the winning reference was matched to (-1 when none);
-    window_certified ``[B] float32``: fraction of the map's window searches certified equal to
-    brute force (1.0 for the brute-force matcher; a search with a large best ``s`` -- a view spoilt
-    by a false or missing star -- often cannot be certified, which does not make it wrong);
-    strip_certified ``[B] bool``: the strip search of verification provably tested every guide
-    neighbour whose box could hold a point (always True with ``strip=0``);
-    identified ``[B] bool``: the map was identified (improved mode: it passed the match-count and
-    residual tests; a rejected map is reported all -1 rather than wrong);
-    attitude_ok ``[B] bool``: a camera was fitted to the labelled stars (both modes; see
-    :mod:`mvdt_jax.attitude`); the fields below are NaN where it is False:
-    quaternion ``[B, 4]`` (camera -> J2000, scalar-last), ra_deg, dec_deg, roll_deg ``[B]`` (the
-    boresight and the angle from east to the camera X axis), focal ``[B]`` (input units per radian),
-    centre_xy ``[B, 2]`` (the image point of the boresight, in the input coordinates), rms_arcsec
-    ``[B]`` and residual_arcsec ``[B, N]`` (NaN on unlabelled points);
-    reason ``[B] int32``: why the map was or was not identified (:mod:`mvdt_jax.reasons`: 0 identified,
-    1 no hypothesis, 2 too few matches, 3 residual, 4 plate scale);
-    mirrored ``[B] bool``: the solution is of the mirror image of the input (``parity="mirrored"``, or
-    what ``parity="auto"`` kept). Its attitude is then that of a camera whose image, mirrored, is
-    the input: a physical camera cannot have taken such a frame, so never report it as one's pointing.
-    """
-
-    labels: jax.Array
-    n_matched: jax.Array
-    score: jax.Array
-    ref_index: jax.Array
-    ref_view: jax.Array
-    ref_star: jax.Array
-    window_certified: jax.Array
-    strip_certified: jax.Array
-    identified: jax.Array
-    attitude_ok: jax.Array
-    quaternion: jax.Array
-    ra_deg: jax.Array
-    dec_deg: jax.Array
-    roll_deg: jax.Array
-    focal: jax.Array
-    centre_xy: jax.Array
-    rms_arcsec: jax.Array
-    residual_arcsec: jax.Array
-    reason: jax.Array
-    mirrored: jax.Array
 
 
 def _feature_columns(triangles: int):
@@ -182,10 +102,10 @@ def view_features(xy, nbr, nbr_ok, nbr_d2, ref, ref_ok, n_valid, views: int, tri
     return jnp.stack(feats, axis=1), jnp.stack(oks, axis=1)
 
 
-TOP_K_FROM = 8  # _top_smallest picks fewer than this many entries by successive minima, more by top_k
+TOP_K_FROM = 8  # top_smallest picks fewer than this many entries by successive minima, more by top_k
 
 
-def _top_smallest(d, n: int):
+def top_smallest(d, n: int):
     """The ``n`` smallest entries of ``d [Q, W]`` per row, ascending (ties: lower column first), as
     ``(values [Q, n], columns [Q, n] int32)``: fewer than ``TOP_K_FROM`` by
     :func:`~mvdt_jax.features.smallest_k` (successive minima, several times faster than ``lax.top_k``
@@ -216,11 +136,11 @@ def match_brute(f, f_ok, db: GuideDatabase, triangles: int, n_cand: int = 1):
         okb = jax.lax.dynamic_slice_in_dim(h_ok, b * BRUTE_BLOCK, BRUTE_BLOCK)
         d = jnp.sum(jnp.abs(f[:, None, :] - hb[None, :, :]), axis=-1)
         d = jnp.where(okb[None, :], d, jnp.inf)
-        s_b, j_b = _top_smallest(d, n_cand)
+        s_b, j_b = top_smallest(d, n_cand)
         # the carry (lower guide indices) comes first, so ties keep the lower index as argmin would
         s_all = jnp.concatenate([best_s, s_b], axis=1)
         k_all = jnp.concatenate([best_k, b * BRUTE_BLOCK + j_b], axis=1)
-        s_new, j = _top_smallest(s_all, n_cand)
+        s_new, j = top_smallest(s_all, n_cand)
         return (s_new, jnp.take_along_axis(k_all, j, axis=1)), None
 
     q = f.shape[0]
@@ -271,7 +191,7 @@ def _window_search(f, f_ok, table_by_sum, sums, order, edges, window: int, n_can
         s, j = min_first_index(d, axis=1, nan_first=True)
         s, j = s[:, None], j[:, None]
     else:
-        s, j = _top_smallest(d, n_cand)
+        s, j = top_smallest(d, n_cand)
     kbest = order[lo[:, None] + j]
     worst = s[:, -1]
     left_gap = jnp.where(lo > 0, l_f - sums[jnp.maximum(lo - 1, 0)], jnp.inf)
@@ -339,7 +259,7 @@ def one_to_one(labels, offset, valid):
     return jnp.where(jnp.any(beaten, axis=1), -1, labels)
 
 
-def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
+def hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
     """Steps 1-6 for one right-handed map: the winning hypothesis and its labels (guide indices).
     ``draws [N]``: the uniform numbers that rank the points for a random reference choice."""
     n = xy.shape[0]
@@ -373,7 +293,7 @@ def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
     kbest, s = kbest.reshape(-1), s.reshape(-1)
     hyp_axy = aux_xy.reshape(-1, 2) if skip else jnp.zeros((kbest.shape[0], 2), f.dtype)
     if 0 < cfg.verify_top < kbest.shape[0]:  # verify only the hypotheses with the smallest s
-        top = _top_smallest(jnp.where(hyp_ok, s, jnp.inf)[None], cfg.verify_top)[1][0]
+        top = top_smallest(jnp.where(hyp_ok, s, jnp.inf)[None], cfg.verify_top)[1][0]
         hyp_row, hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy = (
             a[top] for a in (hyp_row, hyp_ref, hyp_view, hyp_ok, kbest, s, hyp_axy))
     hyp_aux = nbr[hyp_row, hyp_view]
@@ -395,7 +315,7 @@ def _hypotheses(xy, valid, draws, db: GuideDatabase, cfg: MVDTConfig):
     }
 
 
-def _fit(xy, labels, centre, db: GuideDatabase, cfg: MVDTConfig, fast: bool = False):
+def fit_camera(xy, labels, centre, db: GuideDatabase, cfg: MVDTConfig, fast: bool = False):
     """The camera fitted to the labelled points (``labels [N]`` guide indices, -1 none); ``fast`` (with a
     known centre only): :func:`fit_attitude_one`'s LAPACK-free fit."""
     w = labels >= 0
@@ -433,24 +353,24 @@ def relabel_near(xy, valid, att, db: GuideDatabase, cfg: MVDTConfig):
     return jnp.where(ok, cand[j], -1), dmin * att.plate_scale_arcsec
 
 
-def _identify_one(xy, valid, draws, camera, db: GuideDatabase, cfg: MVDTConfig):
+def identify_one(xy, valid, draws, camera, db: GuideDatabase, cfg: MVDTConfig):
     """One right-handed map ``xy [N, 2]``, ``valid [N]``; ``draws [N]``: uniform numbers ranking the
     points for a random reference choice; ``camera [3]``: optical centre (x, y) and the expected focal
     length (0 = unknown), in input units."""
-    return _finish_one(xy, valid, camera, _hypotheses(xy, valid, draws, db, cfg), db, cfg)
+    return finish(xy, valid, camera, hypotheses(xy, valid, draws, db, cfg), db, cfg)
 
 
-def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig, with_camera: bool = False):
+def finish(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig, with_camera: bool = False):
     """The camera fit (and improved mode's relabelling and rejection) of one map given its winning
-    hypothesis ``hyp`` (from :func:`_hypotheses`) -> :class:`Identification`; with ``with_camera`` the
-    triple (Identification, accepted guide indices ``[N]`` (-1 none), the fitted :class:`Attitude`)."""
+    hypothesis ``hyp`` (from :func:`hypotheses`) -> :class:`~mvdt_jax.Solution`; with ``with_camera`` the
+    triple (Solution, accepted guide indices ``[N]`` (-1 none), the fitted :class:`Attitude`)."""
     centre, focal0 = camera[:2], camera[2]
     lab = hyp["labels"]
-    att = _fit(xy, lab, centre, db, cfg, fast=cfg.fast_first_fit and cfg.refine)
+    att = fit_camera(xy, lab, centre, db, cfg, fast=cfg.fast_first_fit and cfg.refine)
     if cfg.refine:  # a loop, not unrolled: the camera fit is compiled once more rather than per round
         def round_(_, carry):
             new_lab = relabel(xy, valid, carry[1], db, cfg)
-            return new_lab, _fit(xy, new_lab, centre, db, cfg, fast=cfg.fast_refine_fit)
+            return new_lab, fit_camera(xy, new_lab, centre, db, cfg, fast=cfg.fast_refine_fit)
 
         lab, att = jax.lax.fori_loop(0, cfg.refine_rounds, round_, (lab, att))
     n_lab = jnp.sum(lab >= 0)
@@ -469,7 +389,7 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
     out = jnp.where(lab >= 0, db.ids[jnp.maximum(lab, 0)], -1).astype(jnp.int32)
     solved = accepted & att.ok
     nan = jnp.float32(jnp.nan)
-    res = Identification(
+    res = Solution(
         labels=out,
         n_matched=jnp.sum(out >= 0).astype(jnp.int32),
         score=hyp["score"].astype(jnp.float32),
@@ -494,91 +414,11 @@ def _finish_one(xy, valid, camera, hyp: dict, db: GuideDatabase, cfg: MVDTConfig
     return (res, lab, att) if with_camera else res
 
 
-def size_buckets(n: int, buckets: int) -> tuple:
-    """The point capacities (ascending, the last is ``n``) a batch of ``n``-point maps is cut into:
-    ``n`` halved ``buckets - 1`` times, each rounded up to a multiple of 8 (duplicates dropped), e.g.
-    ``size_buckets(56, 3) == (16, 32, 56)``. The cost of a map grows about as the square of its
-    capacity, and a compiled kernel per bucket adds about its compile time to the first call."""
-    sizes = {n}
-    for j in range(1, buckets):
-        sizes.add(min(n, max(8, 8 * -(-(n >> j) // 8))))
-    return tuple(sorted(sizes))
 
-
-def hypothesis_sub_chunk(s: int, chunk: int) -> int:
-    """Maps vectorised at once by the hypothesis kernel of a size bucket at padding ``s``: ``chunk`` up
-    to ``SUB_CHUNK_FROM`` points, then the largest power of two <= ``SUB_CHUNK_AREA / s**2`` that divides
-    ``chunk`` (at least 1). The kernel's intermediates grow as ``s**2`` per map (``2s`` hypotheses, each
-    verified against ``s`` points); once they outgrow the cache, fewer maps at once run faster. The
-    A/B measurements behind the area are in docs/ALGORITHM.md §11; labels are identical
-    (experiments/ab/labels.py).
-    """
-    if s <= SUB_CHUNK_FROM:
-        return chunk
-    m = max(1, SUB_CHUNK_AREA // (s * s))
-    return math.gcd(chunk, 1 << (m.bit_length() - 1))  # a divisor of chunk
-
-
-def _map_chunks(db, xy, valid, keys, centres, cfg: MVDTConfig, run: RunOptions, flux=None):
-    """Identify ``[B, N]`` maps in chunks of ``run.chunk`` (``B`` a multiple of it, or below it);
-    ``flux [B, N]`` (brightness, larger = brighter) ranks the references of ``reference="brightest"``.
-
-    Every cost of a map grows with its padded size ``N`` (``N`` references, each verified against
-    ``N`` points), so the maps are sorted by their number of valid points, each map's valid points are
-    moved to the front (order kept), and each chunk runs the kernel compiled for the smallest of
-    :func:`size_buckets` that holds all its valid points (``lax.switch``: one branch runs) to find
-    its winning hypothesis (a large bucket's chunk in sub-chunks: :func:`hypothesis_sub_chunk`); the
-    camera fit that follows runs at the full padding. Every step
-    masks invalid points and breaks ties by index, so the labels equal the unbucketed ones (the camera
-    fit's float32 sums can round differently over a shorter padding, which moves an ill-conditioned
-    fit and, in improved mode, rarely a label); points and maps are put back in input order at the
-    end. Batches with fewer than ``BUCKET_MIN_CHUNKS * buckets`` chunks per device use one kernel,
-    unless they hold ``BUCKET_MIN_MAPS`` maps and at least ``buckets`` chunks."""
-    b, n = xy.shape[:2]
-    chunk = min(run.chunk, b)
-    one = partial(_identify_one, db=db, cfg=cfg)
-    hyp_one = partial(_hypotheses, db=db, cfg=cfg)
-    finish = jax.vmap(partial(_finish_one, db=db, cfg=cfg))
-    draws = reference_draws(xy, valid, keys, flux, cfg)
-    # each bucket's kernel costs a compile; it pays only with several chunks per bucket to run
-    n_chunks = b // chunk
-    use = n_chunks >= BUCKET_MIN_CHUNKS * run.buckets or (b >= BUCKET_MIN_MAPS and n_chunks >= run.buckets)
-    sizes = size_buckets(n, run.buckets) if use else (n,)
-    if len(sizes) == 1:
-        # every point a reference: 2 N hypotheses per map, the intermediates that outgrow the cache
-        sub = hypothesis_sub_chunk(n, chunk) if cfg.lam is None or cfg.lam >= n else chunk
-        if sub >= chunk:
-            return jax.lax.map(lambda a: one(*a), (xy, valid, draws, centres), batch_size=chunk)
-        # a large padding: the hypotheses in sub-chunks (their intermediates in cache), as a large size
-        # bucket runs them (a small batch of big maps, e.g. the cascade's stage 2; docs/ALGORITHM.md §11)
-        def big_chunk(a):  # [chunk, ...] maps
-            hyp = jax.lax.map(lambda t: hyp_one(*t), a[:3], batch_size=sub)
-            return finish(a[0], a[1], a[3], hyp)
-        chunks = jax.tree_util.tree_map(lambda a: a.reshape((b // chunk, chunk) + a.shape[1:]),
-                                        (xy, valid, draws, centres))
-        res = jax.lax.map(big_chunk, chunks)
-        return jax.tree_util.tree_map(lambda a: a.reshape((b,) + a.shape[2:]), res)
-    args, perm, map_order = sort_into_chunks((xy, valid, draws), centres, valid, chunk)
-    size_arr = jnp.array(sizes)
-    hyp_fn = jax.vmap(hyp_one)
-
-    def branch(s):  # the hypotheses at padding s; their labels padded back to n
-        sub = hypothesis_sub_chunk(s, chunk)
-
-        def run(a):
-            pts = (a[0][:, :s], a[1][:, :s], a[2][:, :s])
-            hyp = hyp_fn(*pts) if sub >= chunk else jax.lax.map(lambda t: hyp_one(*t), pts, batch_size=sub)
-            return {**hyp, "labels": jnp.pad(hyp["labels"], ((0, 0), (0, n - s)), constant_values=-1)}
-        return run
-
-    def one_chunk(a):
-        need = jnp.max(jnp.sum(a[1], axis=1))
-        hyp = jax.lax.switch(jnp.searchsorted(size_arr, need), [branch(s) for s in sizes], a)
-        # the camera fit once, at the full padding: it is the largest kernel to compile, and a copy per
-        # bucket ran faster but added its compile time to every bucket (docs/ALGORITHM.md §11)
-        return finish(a[0], a[1], a[3], hyp)
-
-    return unsort_chunks(jax.lax.map(one_chunk, args), perm, map_order)
+def uses_keys(cfg: MVDTConfig, n: int) -> bool:
+    """Whether the kernels draw from the maps' PRNG keys: a random choice of ``lam < n`` references (the
+    condition of :func:`reference_draws`)."""
+    return cfg.reference == "random" and cfg.lam is not None and cfg.lam < n
 
 
 def reference_draws(xy, valid, keys, flux, cfg: MVDTConfig):
@@ -592,88 +432,3 @@ def reference_draws(xy, valid, keys, flux, cfg: MVDTConfig):
     if not uses_keys(cfg, n):
         return jnp.zeros((b, n), xy.dtype)  # unused: no random choice
     return jax.vmap(lambda k: jax.random.uniform(k, (n,)))(keys)
-
-
-@partial(jax.jit, static_argnames=("cfg", "run", "n_devices"))
-def _identify_batch(db, xy, valid, keys, centres, flux, cfg: MVDTConfig, run: RunOptions, n_devices: int = 1):
-    global _trace_count
-    _trace_count += 1
-
-    def per_device(db, xy, valid, keys, centres, flux):
-        return _map_chunks(db, xy, valid, keys, centres, cfg, run, flux)
-
-    return on_devices(per_device, n_devices, db, xy, valid, keys, centres, flux)
-
-
-def identify(db: GuideDatabase, xy, valid=None, lam: int | None = None, mode: str = "faithful", key=None,
-             *, parity: str = "physical", config: MVDTConfig | None = None, check: bool = True,
-             devices: int | None = None, optical_centre=None, focal=None, flux=None,
-             run: RunOptions | None = None, y_down: bool | None = None, **overrides) -> Identification:
-    """Identify star maps with MVDT-SI.
-
-    Args:
-        db: guide database from :func:`mvdt_jax.build_database` (same FOV as the maps).
-        xy: ``[N, 2]`` or ``[B, N, 2]`` centroids, any unit (the method is scale invariant).
-        valid: ``[N]`` / ``[B, N]`` mask (default: all points valid).
-        lam: λ, the maximum number of reference stars (``None`` = all N).
-        mode: ``"faithful"`` (the paper as written).
-        key: ``jax.random`` key (or int seed) for the random reference choice when ``N > λ``
-            (default seed 0; map ``b`` uses ``split(key, B)[b]``).
-        parity: ``"physical"`` (default): the points are a camera image as an image library reads
-            it (x to the right, y = row growing downwards, looking out along the boresight), or any
-            other right-handed tangent-plane frame (the paper protocol); ``"mirrored"``: their mirror
-            image (the contest2019 maps), flipped once here; ``"auto"``: both are tried and each map
-            keeps the one that verifies (identified first, then more matches, then the smaller
-            residual), ``Identification.mirrored`` says which (SPEC "Parity").
-        y_down: deprecated. ``y_down=True`` meant ``parity="mirrored"`` -- right for the contest maps,
-            wrong for camera images, whose rows also grow downwards; it warns and maps onto ``parity``.
-        config: a full :class:`MVDTConfig` (e.g. :data:`SVST_SI`); overrides ``lam``/``mode``.
-        check: validate inputs on the host (shape, mask, finiteness) before compiling.
-        optical_centre: ``[2]`` or ``[B, 2]`` image point of the optical axis in the input
-            coordinates (e.g. ``(W/2, H/2)`` pixels for a W x H sensor);
-            without it the attitude fit estimates the centre, which a small field determines weakly
-            (the boresight direction then follows the fitted centre). Labels hardly depend on it.
-        focal: expected focal length in input units per radian (e.g. ``(W/2) / tan(FOV/2)`` pixels),
-            scalar or ``[B]``; where given, improved mode rejects a solution whose fitted focal length
-            is off by more than ``max_focal_error`` (a wrong match rarely has the right plate scale).
-            Default: unknown, as the paper assumes.
-        flux: ``[N]`` / ``[B, N]`` brightness of each point (any unit, larger = brighter; e.g. a
-            detection's flux). Used by ``reference="brightest"`` only (required there): the ``lam``
-            brightest points are the references. Other configurations ignore it.
-        devices: how many local devices share the batch axis (default: all; the batch is padded
-            with empty maps to a multiple of it). Results do not depend on it. Same as ``run.devices``.
-        run: :class:`RunOptions` (chunk width, size buckets, devices; default: the mode's
-            :data:`RUN_DEFAULTS`).
-        **overrides: fields of :class:`MVDTConfig` (``matcher="brute"``, ``window=64``, ...) or of
-            :class:`RunOptions` (``chunk=4``, ``buckets=1``).
-    Returns:
-        :class:`Identification`; fewer than 4 valid points give all -1.
-    """
-    overrides, run_overrides = split_options(overrides)
-    cfg = replace(config, **overrides) if config is not None else make_config(lam, mode, **overrides)
-    cfg = cfg.validate()
-    if cfg.known_centre and optical_centre is None:  # the fit would hold the centre at (0, 0)
-        raise ValueError("known_centre=True needs optical_centre=(x, y); identify sets it when one is given")
-    run = replace(run or RunOptions(), **run_overrides)
-    if devices is not None:
-        run = replace(run, devices=devices)
-    run = run.resolved(mode)
-    parity = resolve_parity(parity, y_down)
-    if parity == "auto":
-        both = [identify(db, xy, valid, config=cfg, key=key, parity=p, check=check, run=run,
-                         optical_centre=optical_centre, focal=focal, flux=flux)
-                for p in ("physical", "mirrored")]
-        return choose_parity(*both)
-    prep = prepare_batch(xy, valid, cfg, run, parity=parity, key=key, check=check,
-                         optical_centre=optical_centre, focal=focal, flux=flux)
-    cfg, b, n = prep.cfg, prep.b, prep.n
-    if n == 0 or b == 0:  # nothing to identify: run one empty padded map for the output structure
-        res = identify(db, np.zeros((1, 1, 2), np.float32), np.zeros((1, 1), bool), config=cfg, check=False,
-                       run=replace(run, devices=1), parity=parity, flux=np.zeros((1, 1), np.float32),
-                       optical_centre=np.zeros(2, np.float32) if cfg.known_centre else None)
-        res = jax.tree_util.tree_map(lambda a: jnp.repeat(a, b, axis=0), res)
-        res = res._replace(labels=res.labels[:, :n], residual_arcsec=res.residual_arcsec[:, :n])
-        return jax.tree_util.tree_map(lambda a: a[0], res) if prep.single else res
-    res = _identify_batch(db, prep.xy, prep.valid, prep.keys, prep.cameras, prep.flux, cfg,
-                          replace(run, devices=None), n_devices=prep.n_devices)
-    return prep.finish(res)

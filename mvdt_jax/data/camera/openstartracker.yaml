@@ -1,7 +1,7 @@
 name: openstartracker
 # openstartracker science camera (UBNanosatLab): 1392 x 1040 px, 15.777"/px, ~6.1 deg, 0.05 s exposure.
 # Fitted to the development frames by results/tables/camera_calibration.md (python experiments/camera_calibration.py).
-# Fields: mvdt_jax.camera_sim.CameraModel (units in the names; magnitudes are instrumental, about V).
+# Fields: mvdt_jax.Camera (size, FOV, k1) and mvdt_jax.camera_sim.Detector (units in the names; magnitudes are instrumental, about V).
 width_px: 1392
 height_px: 1040
 fov_deg: 6.1                 # horizontal, of the pinhole (before k1)

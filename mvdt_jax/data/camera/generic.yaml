@@ -1,7 +1,7 @@
 name: generic
-# A generic star tracker: 1024 x 1024 px, 12 deg square field. Equal to CameraModel()'s defaults.
+# A generic star tracker: 1024 x 1024 px, 12 deg square field. Equal to camera_sim.GENERIC_CAMERA with Detector()'s defaults.
 # INITIAL GUESSES (a round, middle-of-the-road camera), not fitted to any frame.
-# Fields: mvdt_jax.camera_sim.CameraModel (units in the names; magnitudes are instrumental ~ V).
+# Fields: mvdt_jax.Camera (size, FOV, k1) and mvdt_jax.camera_sim.Detector (units in the names; magnitudes are instrumental ~ V).
 width_px: 1024
 height_px: 1024
 fov_deg: 12.0                # horizontal, of the pinhole (before k1)

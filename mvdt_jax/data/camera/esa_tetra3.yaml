@@ -2,7 +2,7 @@ name: esa_tetra3
 # ESA tetra3 test frames: FLIR Blackfly S (IMX265, 2x2 binned) + 35 mm f/1.9, 1024 x 768 px, ~11.4 deg.
 # Fitted to the development frames (results/tables/camera_calibration.md, python
 # experiments/camera_calibration.py): detections per frame and the fraction a catalog of each depth holds.
-# Fields: mvdt_jax.camera_sim.CameraModel (units in the names; magnitudes are instrumental, about V).
+# Fields: mvdt_jax.Camera (size, FOV, k1) and mvdt_jax.camera_sim.Detector (units in the names; magnitudes are instrumental, about V).
 width_px: 1024
 height_px: 768
 fov_deg: 11.4                # horizontal, of the pinhole (before k1)

@@ -1,0 +1,1 @@
+"""Package data: the contest2019 catalog and maps, camera presets, recommended catalog depths."""

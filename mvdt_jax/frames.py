@@ -1,0 +1,529 @@
+"""Frames in, identities, attitude and WCS out: a thin layer over any identifier (:class:`Solver`).
+
+A *frame* is one centroid list of one camera image: ``xy_px [N, 2]`` in pixels, x = column (to the
+right), y = row (downwards), 0-based with the centre of the top-left pixel at (0, 0) -- what
+:func:`mvdt_jax.image.extract_centroids` returns and every image library reads. Its camera is a
+:class:`~mvdt_jax.Camera` with the frame size and the horizontal field of view (the optical centre at the
+frame centre unless given; parity ``"physical"`` for a camera image, docs/ALGORITHM.md §3.1).
+
+:class:`Solver` holds the catalog (at the depth :mod:`mvdt_jax.depth` chooses), the identifier's
+database and its compiled kernels, and identifies many frames of one camera in one call of
+:func:`mvdt_jax.solve`. Around the identifier it adds what frames need: the catalog depth, the chance
+test (a solution random points could have given is rejected), the attitude summary with the fitted FOV
+and plate scale, per-point sky directions and residuals, and a FITS TAN WCS. The camera is the one the
+identifier fitted (MVDT-SI reports it); an identifier that reports labels only gets a camera fitted to
+them here. A frame that cannot be identified is reported as such (all labels -1 and a message), never
+with a guessed answer.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from . import reasons
+from .camera import Camera, CameraError
+from .depth import DepthError, check_mag_limit, choose_mag_limit, load_frame_catalog
+from .geometry import unit_to_radec
+from .identifiers import MVDT, Identifier, solve
+from .parity import MIRROR_FLIP
+
+MIN_POINTS = 4  # MVDT-SI needs a reference and three neighbours
+MIN_ATTITUDE_MATCHES = 3  # identified stars needed to fit (and so to check) an attitude
+WARN_RMS_PX = 3.0  # residual RMS (in pixels) above which the labels are flagged as doubtful
+WARN_FOV_DEVIATION = 0.05  # |fitted FOV / given FOV - 1| above which the labels are flagged as doubtful
+MAX_RMS_PX = 3.0  # improved mode's residual limit for a frame (in pixels at the centre)
+# improved mode for real frames: a wider candidate search and a database of views that miss up to four of
+# a reference's 7 nearest catalog neighbours, for frames whose detections miss many catalog stars inside
+# the field too (docs/ALGORITHM.md §7); slower per map than the simulation default, which frames allow
+FRAME_PROFILE = dict(skip_window=2048, n_cand=10)
+FRAME_SKIP_RANKS = 7
+# the chance test (coincidence_probability): a solution is kept only when random points would match
+# as many catalog stars as closely with at most this probability, over all the hypotheses tried
+MAX_FALSE_ALARM = 1e-4
+CHANCE_RADIUS_RMS = 3.0  # a chance coincidence: a point within this many residual RMS of a star ...
+CHANCE_RADIUS_MIN_PX = 1.0  # ... and at least this many pixels
+
+
+class FrameError(ValueError):
+    """A bad option or input of the frame pipeline; the message is one line for the user."""
+
+
+class Frame(NamedTuple):
+    """One centroid list: ``point_ids [N]`` (str), ``xy_px [N, 2]`` (see the module docstring), and
+    optionally ``flux [N]`` (brightness, larger = brighter) and the ``file`` it came from."""
+
+    point_ids: np.ndarray
+    xy_px: np.ndarray
+    flux: np.ndarray | None = None
+    file: str = ""
+
+
+class FrameSolution(NamedTuple):
+    """One frame, identified or not.
+
+    summary: JSON-ready dict (file, camera, catalog and depth, parity, identifier, counts, message,
+        notes, time, reference, attitude or None); per point ``labels [N]`` (catalog ids, -1 none),
+        ``ra_deg``, ``dec_deg [N]`` (J2000 direction of each observed ray; NaN when not identified),
+        ``residual_arcsec [N]`` (NaN on unlabelled points); ``att``: the frame's camera as a
+        :class:`mvdt_jax.attitude.Attitude` (host arrays; ``None`` when not identified; for a mirrored
+        solution that of the mirror image); ``wcs``: a FITS TAN WCS header of the frame (``None`` when
+        not identified); ``cat``: the catalog; ``result``: this frame's row of the identifier's
+        :class:`mvdt_jax.Solution`.
+    """
+
+    summary: dict
+    labels: np.ndarray
+    ra_deg: np.ndarray
+    dec_deg: np.ndarray
+    residual_arcsec: np.ndarray
+    att: object
+    wcs: object
+    cat: object
+    result: object
+
+
+def frame_max_rms_arcsec(camera: Camera) -> float:
+    """Improved mode's residual limit for a frame of ``camera``: :data:`MAX_RMS_PX` at the centre, in
+    arcsec."""
+    return MAX_RMS_PX * 3600.0 * math.degrees(math.atan(1.0 / camera.focal))
+
+
+def frame_identifier(camera: Camera, mode: str = "improved", lam: int | None = None) -> MVDT:
+    """The MVDT-SI identifier the frame pipeline uses by default: improved mode with
+    :data:`FRAME_PROFILE` on a database of :data:`FRAME_SKIP_RANKS` skip ranks and a residual limit in
+    pixels (centroids of real frames are often worse than 0.5 px), or faithful mode (the paper)."""
+    if mode == "improved":
+        return MVDT.improved(lam, max_rms_arcsec=frame_max_rms_arcsec(camera), skip_ranks=FRAME_SKIP_RANKS,
+                             **FRAME_PROFILE)
+    if mode == "faithful":
+        return MVDT.faithful(lam)
+    raise FrameError(f"mode must be improved or faithful, got {mode!r}")
+
+
+def _pad(n: int) -> int:
+    """Static point capacity for ``n`` points (few distinct shapes -> few compilations)."""
+    return max(16, 1 << (max(n, 1) - 1).bit_length())
+
+
+def _finite_or_none(x, digits=None):
+    x = float(x)
+    if not math.isfinite(x):
+        return None
+    return round(x, digits) if digits is not None else x
+
+
+def _describe(ident) -> tuple[str, object]:
+    """The summary's ``mode`` and ``lam`` for an identifier (the name and ``None`` for a non-MVDT one)."""
+    cfg = getattr(getattr(ident, "improved", ident), "config", None)
+    if ident.family == "mvdt" and cfg is not None:
+        return getattr(ident, "mode", "improved"), "N" if cfg.lam is None else cfg.lam
+    return ident.name, None
+
+
+class Solver:
+    """Frames of one camera: ``Solver(camera)`` then ``solver.solve(xy_px)`` (one frame) or
+    ``solver.solve_many(frames)`` (one batched call).
+
+    Args:
+        camera: the :class:`~mvdt_jax.Camera` (frame size and FOV needed; its optical centre,
+            ``fit_centre`` and parity are shared by the frames).
+        identifier: any registered identifier (:mod:`mvdt_jax.identifiers`); default
+            :func:`frame_identifier` of the camera (improved MVDT-SI for frames).
+        catalog: ``"hipparcos"`` or ``"contest2019"``; mag_limit: the catalog depth (V) for hipparcos,
+            or ``None``/``"auto"``: :func:`mvdt_jax.depth.choose_mag_limit` of the batch's median number
+            of points (a database per depth, kept).
+        seed: the identifier's random choices (MVDT-SI faithful mode: references when ``N > lam``).
+        capacity: static point capacity (default: the next power of two >= the largest frame, at
+            least 16); a frame with more points keeps its ``capacity`` brightest where fluxes are given,
+            and raises otherwise.
+        database_cache: where MVDT-SI's guide databases are kept on disk (``"auto"``, a folder, ``None``:
+            not kept; :mod:`mvdt_jax.database_cache`).
+    """
+
+    def __init__(self, camera: Camera, *, identifier: Identifier | None = None, catalog: str = "hipparcos",
+                 mag_limit=None, seed: int = 0, capacity: int | None = None, database_cache="auto"):
+        if not isinstance(camera, Camera):
+            raise FrameError(f"camera must be a mvdt_jax.Camera, got {type(camera).__name__}")
+        if not camera.has_frame or camera.horizontal_fov_deg is None:
+            raise FrameError("a frame's camera needs its size (width_px, height_px) and its FOV (fov_deg)")
+        if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int)
+                                     or capacity < MIN_POINTS):
+            raise FrameError(f"capacity must be an integer >= {MIN_POINTS}, got {capacity!r}")
+        self.camera = camera
+        self.identifier = frame_identifier(camera) if identifier is None else identifier
+        self.catalog, self.seed, self.capacity, self.database_cache = catalog, seed, capacity, database_cache
+        try:
+            self.mag_limit = check_mag_limit(catalog, mag_limit)
+        except DepthError as exc:
+            raise FrameError(str(exc)) from None
+
+    def database(self, mag_limit: float | None):
+        """``(Catalog, database)`` at ``mag_limit`` (kept in this process for the few last depths and
+        identifier kinds; MVDT-SI's also on disk)."""
+        try:
+            cat = load_frame_catalog(self.catalog, mag_limit)
+        except DepthError as exc:
+            raise FrameError(str(exc)) from None
+        cache = self.database_cache if self.identifier.family == "mvdt" else None
+        return cat, _frame_database(self.identifier, cat, float(self.camera.horizontal_fov_deg), cache)
+
+    def depth(self, counts) -> tuple[float | None, str]:
+        """The catalog depth for frames of ``counts`` points and the rule that chose it."""
+        if self.mag_limit is not None:
+            return self.mag_limit, "given"
+        if self.catalog != "hipparcos":
+            return None, "fixed"
+        return choose_mag_limit(int(np.median(counts)), self.camera, self.catalog)
+
+    def solve(self, frame, point_ids=None, flux=None) -> FrameSolution:
+        """One frame: a :class:`Frame`, or ``xy_px [N, 2]`` pixels (``point_ids`` default ``"1".."N"``)."""
+        if not isinstance(frame, Frame):
+            xy = np.asarray(frame, np.float64).reshape(-1, 2)
+            ids = (np.array([str(i + 1) for i in range(len(xy))]) if point_ids is None
+                   else np.asarray(point_ids))
+            frame = Frame(ids, xy, None if flux is None else np.asarray(flux, np.float64))
+        return self.solve_many([frame])[0]
+
+    def solve_many(self, frames: Sequence[Frame]) -> list[FrameSolution]:
+        """Identify ``frames`` (one call of the identifier for all) -> one :class:`FrameSolution` each."""
+        frames = [self._trim(f) for f in _check_frames(frames)]
+        if not frames:
+            return []
+        t0 = time.perf_counter()
+        counts = np.array([len(f.xy_px) for f in frames])
+        depth, depth_rule = self.depth(counts)
+        cat, db = self.database(depth)
+        cap = _pad(int(counts.max())) if self.capacity is None else self.capacity
+        b = len(frames)
+        xy = np.zeros((b, cap, 2), np.float32)
+        valid = np.zeros((b, cap), bool)
+        flux = np.zeros((b, cap), np.float32) if all(f.flux is not None for f in frames) else None
+        for i, f in enumerate(frames):
+            xy[i, :len(f.xy_px)] = f.xy_px
+            valid[i, :len(f.xy_px)] = True
+            if flux is not None:
+                flux[i, :len(f.xy_px)] = f.flux
+        sol = solve(self.identifier, db, xy, valid, camera=self.camera, flux=flux, key=self.seed)
+        sol = jax.tree_util.tree_map(np.asarray, sol._replace(detail=None))
+        cams = frame_cameras(sol, xy, valid, cat, self.camera, fit=self.identifier.family != "mvdt")
+        elapsed = time.perf_counter() - t0
+        mode, lam = _describe(self.identifier)
+        rejects = not (self.identifier.family == "mvdt" and mode == "faithful")
+        context = dict(camera=self.camera, cat=cat, catalog=self.catalog, depth=depth, depth_rule=depth_rule,
+                       mode=mode, lam=lam, rejects_chance=rejects, time_s=elapsed / b)
+        out = []
+        for i, f in enumerate(frames):
+            n = len(f.xy_px)
+            row = jax.tree_util.tree_map(lambda a, i=i: a[i], sol)
+            att, rays, labels, mirrored = (c[i] for c in cams)
+            out.append(_frame_solution(f, labels[:n], att, rays[:n], row, mirrored, **context))
+        return out
+
+    def _trim(self, frame: Frame) -> Frame:
+        n = len(frame.xy_px)
+        if self.capacity is None or n <= self.capacity:
+            return frame
+        if frame.flux is None:
+            raise FrameError(f"{frame.file or 'frame'}: {n} points, more than the solver's capacity "
+                             f"{self.capacity}, and no flux to keep the brightest")
+        keep = np.sort(np.argsort(-np.asarray(frame.flux), kind="stable")[:self.capacity])
+        return Frame(np.asarray(frame.point_ids)[keep], np.asarray(frame.xy_px)[keep],
+                     np.asarray(frame.flux)[keep], frame.file)
+
+
+_DATABASES: dict = {}
+_DATABASES_KEPT = 4
+
+
+def _frame_database(ident, cat, fov_deg: float, cache_dir):
+    """The identifier's database of ``cat`` at ``fov_deg``, built once for each recipe (identifiers of
+    one kind with the same database options share it)."""
+    inner = getattr(ident, "improved", ident)
+    key = (ident.family, getattr(inner, "skip_ranks", None), getattr(ident, "kind", None), id(cat), fov_deg,
+           cache_dir)
+    if key not in _DATABASES:
+        if len(_DATABASES) >= _DATABASES_KEPT:
+            _DATABASES.pop(next(iter(_DATABASES)))
+        _DATABASES[key] = (cat, ident.build_database(cat, fov_deg, cache_dir=cache_dir))
+    return _DATABASES[key][1]
+
+
+def _check_frames(frames: Sequence[Frame]) -> list:
+    out = []
+    for f in frames:
+        xy = np.asarray(f.xy_px, np.float64).reshape(-1, 2)
+        if len(f.point_ids) != len(xy):
+            raise FrameError(f"{f.file or 'frame'}: {len(f.point_ids)} point ids for {len(xy)} points")
+        if not np.all(np.isfinite(xy)):
+            raise FrameError(f"{f.file or 'frame'}: non-finite centroid coordinates")
+        if f.flux is not None and len(np.ravel(f.flux)) != len(xy):
+            raise FrameError(f"{f.file or 'frame'}: {len(np.ravel(f.flux))} fluxes for {len(xy)} points")
+        out.append(f._replace(xy_px=xy))
+    return out
+
+
+def frame_cameras(sol, xy, valid, cat, camera: Camera, fit: bool = False):
+    """Per frame of a host :class:`~mvdt_jax.Solution` ``sol`` (``[B, ...]``) of ``xy [B, N, 2]``: the
+    camera as an :class:`~mvdt_jax.attitude.Attitude` (host arrays) in the frame the identifier solved
+    (mirrored ones flipped), each point's ray ``[N, 3]`` (J2000), the labels ``[N]`` (int64, -1 on
+    padding) and the mirrored flag. The identifier's own camera (MVDT-SI reports it), or with ``fit`` (an
+    identifier that reports labels only) a camera fitted here to its labels (one batched fit)."""
+    from .attitude import fit_attitude, pixels_to_rays
+    from .result import attitude_of
+
+    labels = np.where(valid, sol.labels, -1).astype(np.int64)
+    mirrored = np.asarray(sol.mirrored, bool).reshape(-1)
+    flip = np.where(mirrored[:, None], MIRROR_FLIP[None, :], 1.0).astype(np.float32)  # [B, 2]
+    xy_fit = (xy * flip[:, None, :]).astype(np.float32)
+    width = float(camera.width_px)
+    if not fit:  # the identifier's camera
+        att = jax.vmap(attitude_of)(sol._replace(detail=None), flip)
+        fov = 2.0 * np.degrees(np.arctan(width / (2.0 * np.asarray(att.focal, np.float64))))
+        att = att._replace(ra_deg=np.asarray(sol.ra_deg), dec_deg=np.asarray(sol.dec_deg),
+                           roll_deg=np.asarray(sol.roll_deg), fov_deg=fov.astype(np.float32),
+                           n_used=np.asarray(sol.n_matched))
+    else:  # labels only: fit the camera to them
+        idx = cat.index_of(np.maximum(labels, 0))
+        use = (labels >= 0) & (idx >= 0)
+        v = np.where(use[..., None], cat.unit_vectors[np.maximum(idx, 0)], 0.0)
+        centre = camera.centre
+        att = fit_attitude(xy_fit, v, use, width=width,
+                           centre_xy=None if centre is None else np.asarray(centre)[None, :] * flip,
+                           fit_centre=centre is None)
+    rays = np.asarray(pixels_to_rays(att, xy_fit), np.float64)
+    att = jax.tree_util.tree_map(np.asarray, att)
+    atts = [jax.tree_util.tree_map(lambda a, i=i: a[i], att) for i in range(len(labels))]
+    return atts, rays, labels, mirrored
+
+
+def catalog_stars_in_frame(att, cat, camera: Camera, mirrored: bool) -> int:
+    """How many catalog stars the fitted camera ``att`` puts inside the frame."""
+    u = np.asarray(cat.unit_vectors, np.float64) @ np.asarray(att.rotation, np.float64)  # camera frame
+    front = u[:, 2] > 1e-6
+    z = np.where(front, u[:, 2], 1.0)[:, None]
+    xy = np.asarray(att.centre_xy, np.float64) + float(att.focal) * u[:, :2] / z
+    if mirrored:  # the fit's frame is (x, -y)
+        xy[:, 1] = -xy[:, 1]
+    inside = (front & (xy[:, 0] >= -0.5) & (xy[:, 0] <= camera.width_px - 0.5) & (xy[:, 1] >= -0.5)
+              & (xy[:, 1] <= camera.height - 0.5))
+    return int(inside.sum())
+
+
+def coincidence_probability(n_points: int, n_matched: int, n_catalog: int, radius_px: float,
+                            area_px2: float) -> float:
+    """An upper bound on the chance that ``n_points`` random points in a frame of ``area_px2`` pixels
+    match ``n_matched`` or more of the ``n_catalog`` catalog stars in it within ``radius_px``, over the
+    ``n_points**2`` hypotheses (references x candidates) a search may try: ``min(1, n_points**2 *
+    P(X >= n_matched))`` with ``X ~ Binomial(n_catalog, 1 - exp(-n_points pi r^2 / area))``. A true
+    solution has many stars matched to a fraction of a pixel (vanishing chance); a wrong one found
+    among dense catalog stars and many points has a few matches at a few pixels."""
+    from scipy.stats import binom
+
+    p = -math.expm1(-n_points * math.pi * radius_px**2 / area_px2)
+    tail = float(binom.sf(n_matched - 1, max(n_catalog, n_matched), p))
+    return min(1.0, float(n_points) ** 2 * tail)
+
+
+def _unidentified_message(n: int, n_labelled: int, reason: int, rejects_chance: bool) -> str:
+    if n == 0:
+        return "not identified: no stars found"
+    if n < MIN_POINTS:
+        return f"not identified: {n} point(s), at least {MIN_POINTS} are needed"
+    if n_labelled >= MIN_ATTITUDE_MATCHES:
+        return f"not identified: the {n_labelled} matched stars give no usable attitude (degenerate geometry)"
+    if n_labelled == 0 and rejects_chance:
+        why = reasons.REASONS[int(reason)] if 0 <= int(reason) < len(reasons.REASONS) else "unknown"
+        return f"not identified: no hypothesis passed the identifier's tests (first failed: {why})"
+    return (f"not identified: {n_labelled} star(s) matched, at least {MIN_ATTITUDE_MATCHES} are needed to "
+            "fit and check an attitude")
+
+
+def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera: Camera, cat, catalog, depth,
+                    depth_rule, mode, lam, rejects_chance: bool, time_s) -> FrameSolution:
+    """Summary and outputs of one frame after the batched identification."""
+    n = len(f.xy_px)
+    labels = np.asarray(labels, np.int64)
+    notes = []
+    outside = int(np.sum((f.xy_px[:, 0] < -0.5) | (f.xy_px[:, 0] > camera.width_px - 0.5)
+                         | (f.xy_px[:, 1] < -0.5) | (f.xy_px[:, 1] > camera.height - 0.5)))
+    if outside:
+        notes.append(f"{outside} point(s) lie outside the {camera.width_px} x {camera.height} px frame")
+    n_labelled = int(np.sum(labels >= 0))
+    ra = np.full(n, np.nan)
+    dec = np.full(n, np.nan)
+    resid = np.full(n, np.nan)
+    ok = False
+    chance = None
+    if n_labelled >= MIN_ATTITUDE_MATCHES and bool(att.ok):
+        rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
+        n_cat = catalog_stars_in_frame(att, cat, camera, mirrored)
+        radius_px = max(CHANCE_RADIUS_MIN_PX, CHANCE_RADIUS_RMS * rms_px)
+        chance = coincidence_probability(n, n_labelled, n_cat, radius_px,
+                                         float(camera.width_px) * float(camera.height))
+    # an identifier that rejects doubtful solutions rejects one that could be chance; faithful MVDT-SI
+    # (the paper, which rejects nothing) keeps it and flags it implausible
+    if chance is not None and chance > MAX_FALSE_ALARM and rejects_chance:
+        message = (f"not identified: {n_labelled} matches at {rms_px:.2f} px RMS among {n_cat} catalog stars "
+                   f"in the frame could be chance (false-alarm probability {chance:.1e} > "
+                   f"{MAX_FALSE_ALARM:g})")
+    elif chance is not None:
+        ok = True
+        ra, dec = unit_to_radec(rays)
+        resid = np.where(labels >= 0, np.asarray(att.residual_arcsec[:n], np.float64), np.nan)
+        message = f"identified {n_labelled} of {n} points"
+    else:
+        message = _unidentified_message(n, n_labelled, one.reason, rejects_chance)
+    if not ok:
+        labels = np.full(n, -1, np.int64)
+        att = None
+    plausible = attitude = wcs = None
+    if ok:
+        att = att._replace(residual_arcsec=np.asarray(att.residual_arcsec[:n]))
+        rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
+        fov_dev = float(att.fov_deg) / float(camera.horizontal_fov_deg) - 1.0
+        plausible = (rms_px <= WARN_RMS_PX and abs(fov_dev) <= WARN_FOV_DEVIATION
+                     and chance <= MAX_FALSE_ALARM)
+        if chance > MAX_FALSE_ALARM:
+            notes.append(f"{n_labelled} matches at {rms_px:.2f} px RMS could be chance (false-alarm "
+                         f"probability {chance:.1e}): the labels are probably wrong")
+        if rms_px > WARN_RMS_PX:
+            notes.append(f"residual RMS {rms_px:.1f} px is large: some labels are probably wrong")
+        if abs(fov_dev) > WARN_FOV_DEVIATION:
+            notes.append(f"the fitted FOV {float(att.fov_deg):.3f} deg differs from the given "
+                         f"{camera.horizontal_fov_deg:g} by {100 * fov_dev:+.1f} %: the labels are probably "
+                         "wrong (or the frame width is)")
+        if mirrored:
+            notes.append("the frame is a MIRROR image of the sky (solved with the y axis flipped): no "
+                         "physical camera takes such a frame, so the attitude is that of its mirror image")
+        centre_in = np.asarray(att.centre_xy, np.float64) * (MIRROR_FLIP if mirrored else 1.0)
+        attitude = {
+            "ra_deg": _finite_or_none(att.ra_deg, 6),
+            "dec_deg": _finite_or_none(att.dec_deg, 6),
+            "roll_deg": _finite_or_none(att.roll_deg, 4),
+            "quaternion_xyzw": [round(float(q), 8) for q in att.quaternion],
+            "fitted_fov_deg": _finite_or_none(att.fov_deg, 5),
+            "plate_scale_arcsec_per_px": _finite_or_none(att.plate_scale_arcsec, 4),
+            "focal_px": _finite_or_none(att.focal, 3),
+            "centre_px": [round(float(centre_in[0]), 3), round(float(centre_in[1]), 3)],
+            "centre_fitted": bool(camera.fit_centre),
+            "rms_arcsec": _finite_or_none(att.rms_arcsec, 3),
+            "rms_px": round(rms_px, 4),
+            "n_used": int(att.n_used),
+            "mirrored": bool(mirrored),
+        }
+        wcs = frame_wcs(att, centre_in, camera, mirrored)
+    summary = {
+        "file": str(f.file),
+        "catalog": catalog,
+        "mag_limit": depth,
+        "mag_limit_rule": depth_rule,
+        "n_catalog_stars": int(len(cat)),
+        "fov_deg": float(camera.horizontal_fov_deg),
+        "width_px": int(camera.width_px),
+        "height_px": int(camera.height),
+        "parity": camera.parity,
+        "mode": mode,
+        "lam": lam,
+        "n_points": n,
+        "n_identified": int(np.sum(labels >= 0)),
+        "identified": ok,
+        "mirrored": bool(mirrored) if ok else None,
+        "plausible": plausible,
+        "false_alarm_probability": chance,
+        "message": message,
+        "notes": notes,
+        "time_s": round(time_s, 4),
+        "reference": None,
+        "attitude": attitude,
+    }
+    ref_index = int(one.ref_index)
+    if ok and 0 <= ref_index < n:
+        summary["reference"] = {"point_id": str(f.point_ids[ref_index]), "star_id": int(one.ref_star)}
+    return FrameSolution(summary, labels, ra, dec, resid, att, wcs, cat, one)
+
+
+def frame_wcs(att, centre_px, camera: Camera, mirrored: bool):
+    """FITS TAN WCS header of a solved frame. A mirrored solution was fitted in the flipped frame
+    ``(x, -y)``: its CD matrix's y column changes sign, so ``det CD < 0`` says the image is mirrored."""
+    from .wcs import tan_wcs_header
+
+    header = tan_wcs_header(np.asarray(att.rotation, np.float64), float(att.focal),
+                            np.asarray(centre_px, np.float64), int(camera.width_px), int(camera.height))
+    if mirrored:
+        for key in ("CD1_2", "CD2_2"):
+            header[key] = -header[key]
+    return header
+
+
+def guess_frame_size(xy_px) -> tuple:
+    """Frame size ``(width, height)`` guessed from the points: the width is the power of two nearest
+    (in ratio) to the largest coordinate (489 -> 512, 513.7 -> 512, 1000 -> 1024; the boundary between
+    512 and 1024 is 724) and the frame square. Pass the size when it is known: the optical centre is
+    taken at the frame centre."""
+    xy = np.asarray(xy_px, np.float64).reshape(-1, 2)
+    m = float(np.max(xy)) if xy.size else 0.0
+    if not m >= 1.0:
+        raise FrameError("cannot guess the frame size from the coordinates (none is >= 1): pass the width")
+    width = int(2 ** round(math.log2(m)))
+    return width, width
+
+
+def frame_camera(fov_deg, width_px, height_px, **fields) -> Camera:
+    """A frame's :class:`~mvdt_jax.Camera` from user options, a bad value as a :class:`FrameError`."""
+    try:
+        return Camera(width_px=width_px, height_px=height_px, fov_deg=fov_deg, **fields)
+    except CameraError as exc:
+        raise FrameError(str(exc)) from None
+
+
+def unidentified_reason(summary: dict, best_match: dict | None = None, evidence: Sequence[str] = (),
+                        retry: dict | None = None, retry_note: str = "") -> str:
+    """Why a frame was not identified, as ``"; "``-joined clauses (``""`` when it was identified).
+
+    ``summary``: the frame's :attr:`FrameSolution.summary`; its message comes first. ``best_match``:
+    the identification's best feature match ``{"point_id", "view", "star_id", "score"}`` (from
+    :attr:`FrameSolution.result`: ``ref_index`` -> point id, ``ref_view``, ``ref_star``, ``score``;
+    left out when ``point_id`` is ``None``). ``evidence``: the caller's own clauses (what an independent
+    solver or the caller's checks say about the frame), in order. ``retry``: the same frame solved
+    again in improved mode with identifier overrides ``retry["overrides"]``, a dict with that run's
+    summary keys ``message``, ``identified`` and ``attitude``: what it gives (``retry_note`` right after
+    its message when it identified the frame), its residual RMS and fitted FOV, and whether the
+    default residual limit (:func:`frame_max_rms_arcsec` of ``summary``'s camera) rejects it."""
+    if summary["identified"]:
+        return ""
+    parts = [summary["message"]]
+    if best_match and best_match.get("point_id") is not None:
+        parts.append(f"best feature match {best_match['point_id']} (view {best_match['view']}) -> "
+                     f"{best_match['star_id']} at s = {best_match['score']:.3f}")
+    parts += list(evidence)
+    if retry:
+        ov = ", ".join(f"{k}={v:g}" for k, v in retry["overrides"].items())
+        txt = f"with {ov}: {retry['message']}"
+        if retry["identified"]:
+            txt += retry_note
+        if retry["identified"] and retry["attitude"]:
+            a = retry["attitude"]
+            dev = 100 * (a["fitted_fov_deg"] / summary["fov_deg"] - 1)
+            txt += (f", RMS {a['rms_arcsec']:.1f}″ = {a['rms_px']:.2f} px,"
+                    f" fitted FOV {a['fitted_fov_deg']:.3f}° ({dev:+.1f} %)")
+            camera = Camera(width_px=int(summary["width_px"]), height_px=int(summary["height_px"]),
+                            fov_deg=float(summary["fov_deg"]))
+            lim = frame_max_rms_arcsec(camera)
+            if a["rms_arcsec"] > lim:
+                txt += f"; the default max_rms_arcsec = {lim:g}″ rejects that"
+        parts.append(txt)
+    return "; ".join(parts)
+
+
+def with_camera(solver: Solver, **fields) -> Solver:
+    """``solver`` for a camera with ``fields`` replaced (the same identifier, catalog and depth)."""
+    return Solver(replace(solver.camera, **fields), identifier=solver.identifier, catalog=solver.catalog,
+                  mag_limit=solver.mag_limit, seed=solver.seed, capacity=solver.capacity,
+                  database_cache=solver.database_cache)
