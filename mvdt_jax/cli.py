@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import importlib.util
 import json
 import os
 import re
@@ -326,6 +327,8 @@ def _identify(args) -> int:
         _check_writable(option, many and per_frame, what)
     if args.save_centroids and not all(is_image(p) for p in paths):
         raise CliError("--save-centroids needs image inputs (a centroid list is already one)")
+    if args.plot and importlib.util.find_spec("matplotlib") is None:
+        raise CliError("--plot needs matplotlib: pip install 'mvdt-jax[plot]'")
     failed = 0
     items = []
     show = many and sys.stderr.isatty()
