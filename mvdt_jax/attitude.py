@@ -482,11 +482,6 @@ def fit_attitude(xy, v, w, width=None, centre_xy=None, *, fit_centre: bool = Fal
     return jax.tree_util.tree_map(lambda a: a[0], att) if single else att
 
 
-def fov_deg_for_width(attitude: Attitude, width):
-    """Fitted field of view (deg) of a frame ``width`` input units wide: ``2 atan(width / 2 focal)``."""
-    return jnp.degrees(2.0 * jnp.arctan(0.5 * jnp.asarray(width, jnp.float32) * attitude.plate_scale))
-
-
 def camera_rays(attitude: Attitude, xy):
     """Unit camera-frame rays ``[..., N, 3]`` of points ``xy [..., N, 2]`` (same frame as the fit)."""
     xy = jnp.asarray(xy, jnp.float32)

@@ -157,15 +157,6 @@ class Camera:
         return None
 
     @property
-    def image_centre_px(self) -> tuple:
-        """The optical centre to report and project with: :attr:`centre` ignoring ``fit_centre`` (the
-        start of a fit). Needs the frame size or ``centre_px``."""
-        c = replace(self, fit_centre=False).centre
-        if c is None:
-            raise CameraError("the optical centre is unknown: give centre_px or the frame size")
-        return c
-
-    @property
     def solid_angle_sr(self) -> float:
         """Solid angle of the frame (a pinhole rectangle about its centre); needs size and FOV."""
         f = self.focal
@@ -191,5 +182,3 @@ class Camera:
         out = {f.name: getattr(self, f.name) for f in fields(self)}
         return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
 
-
-CAMERA_FIELDS = tuple(f.name for f in fields(Camera))

@@ -12,7 +12,6 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-ANGLE_COLUMNS = (0, 1, 2, 3, 4, 5)
 EDGE_COLUMNS = (6, 7, 8, 9, 10, 11)
 TRIANGLE1_COLUMNS = (0, 1, 2, 6, 7, 8)  # single-triangle (SVST-SI) slice of a feature
 

@@ -122,12 +122,6 @@ def standardise_jnp(points_xy, origin_xy, aux_xy):
     return jnp.stack([x, y], axis=-1)
 
 
-def rotation_2d_jnp(angle_rad):
-    """2x2 counter-clockwise rotation matrix ``[..., 2, 2]``."""
-    c, s = jnp.cos(angle_rad), jnp.sin(angle_rad)
-    return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
-
-
 def rotation_about_axis(axis, angle_rad) -> np.ndarray:
     """3x3 right-handed rotation by ``angle_rad`` about unit ``axis [3]`` (Rodrigues)."""
     a = np.asarray(axis, dtype=np.float64)

@@ -4,6 +4,7 @@ folder, it simulates camera-preset frames and its CLI solves a real frame (and t
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import sysconfig
@@ -43,8 +44,12 @@ def _run(python, code_or_args, cwd, env, timeout=600):
 
 @pytest.mark.slow
 def test_wheel_installs_and_runs_outside_the_repository(tmp_path):
-    dist = tmp_path / "dist"
-    _run(sys.executable, ["-m", "pip", "wheel", str(ROOT), "--no-deps", "-q", "-w", str(dist)], tmp_path,
+    src, dist = tmp_path / "src", tmp_path / "dist"  # built from a copy: no build/ left in the checkout
+    for name in ("pyproject.toml", "README.md", "mvdt_jax", "experiments"):
+        copy = shutil.copytree if (ROOT / name).is_dir() else shutil.copy
+        copy(ROOT / name, src / name, **({"ignore": shutil.ignore_patterns("__pycache__")}
+                                         if (ROOT / name).is_dir() else {}))
+    _run(sys.executable, ["-m", "pip", "wheel", str(src), "--no-deps", "-q", "-w", str(dist)], tmp_path,
          os.environ.copy())
     wheel = next(dist.glob("mvdt_jax-*.whl"))
     env_dir = tmp_path / "venv"

@@ -106,10 +106,6 @@ class CatalogTables:
         idx_bytes = 2 if self.n_stars < 32768 else 4
         return self.n_pairs * (4 + 2 * idx_bytes)
 
-    def catalog_bytes(self) -> int:
-        """Bytes of the catalog unit vectors (float32), needed by every verification."""
-        return self.n_stars * 3 * 4
-
 
 _TABLE_CACHE: dict = {}
 

@@ -202,13 +202,11 @@ def identify(
     max_triples: int = 500,
     max_candidates: int = 64,
     min_matches: int = 4,
-    time_limit_s: float | None = None,
     **geometry,
 ):
     """Identify star maps with the Pyramid algorithm (host loop over maps), given the true camera
     geometry (see :func:`mvdt_jax.baselines.common.observed_geometry`). ``max_triples`` bounds the
-    search per map; ``time_limit_s`` (optional) per map too. Returns a
-    :class:`~mvdt_jax.baselines.common.BaselineResult`."""
+    search per map. Returns a :class:`~mvdt_jax.baselines.common.BaselineResult`."""
 
     def solve(geo):
         b, n = geo.valid.shape
