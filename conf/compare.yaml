@@ -8,7 +8,7 @@
 #   python experiments/compare.py protocols=[camera] algorithms=[gmv,pyramid,tetra3rs,cedar]
 defaults:
   - _self_
-  - camera: generic      # conf/camera/: protocols=[camera] only
+  - camera: generic      # mvdt_jax/data/camera/: protocols=[camera] only
   - override hydra/launcher: joblib_serial
 
 algorithms: [mvdt_faithful, mvdt_improved, gmv, pyramid, stod, siss, tetra3rs, cedar]
@@ -36,6 +36,8 @@ results_dir: results
 records_dir: ${results_dir}/records/compare
 
 hydra:
+  searchpath:  # the camera presets are package data (mvdt_jax/data/camera/)
+    - pkg://mvdt_jax.data
   run:
     dir: outputs/compare/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:

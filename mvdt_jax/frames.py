@@ -31,7 +31,7 @@ from . import reasons
 from .camera import Camera, CameraError
 from .depth import DepthError, check_mag_limit, choose_mag_limit, load_frame_catalog
 from .geometry import unit_to_radec
-from .identifiers import MVDT, Identifier, solve
+from .identifiers import MVDT, Cascade, Identifier, solve
 from .parity import MIRROR_FLIP
 
 MIN_POINTS = 4  # MVDT-SI needs a reference and three neighbours
@@ -95,16 +95,34 @@ def frame_max_rms_arcsec(camera: Camera) -> float:
     return MAX_RMS_PX * 3600.0 * math.degrees(math.atan(1.0 / camera.focal))
 
 
-def frame_identifier(camera: Camera, mode: str = "improved", lam: int | None = None) -> MVDT:
-    """The MVDT-SI identifier the frame pipeline uses by default: improved mode with
+def frame_identifier(camera: Camera, mode: str = "improved", lam: int | None = None, *,
+                     brightness: bool = True, cascade: bool = True):
+    """The MVDT-SI identifier the frame pipeline uses by default. Improved mode (λ=N) with
     :data:`FRAME_PROFILE` on a database of :data:`FRAME_SKIP_RANKS` skip ranks and a residual limit in
-    pixels (centroids of real frames are often worse than 0.5 px), or faithful mode (the paper)."""
-    if mode == "improved":
-        return MVDT.improved(lam, max_rms_arcsec=frame_max_rms_arcsec(camera), skip_ranks=FRAME_SKIP_RANKS,
-                             **FRAME_PROFILE)
+    pixels (centroids of real frames are often worse than 0.5 px), through the cascade
+    (:class:`~mvdt_jax.Cascade`, the same labels, most frames decided by its cheap first stage) whose
+    first stage takes the brightest points as references where the frames carry a measured brightness
+    (``brightness``: the brightest detections are the least likely to be noise) -- or, with ``lam`` or
+    ``cascade=False``, improved mode itself; or faithful mode (the paper)."""
     if mode == "faithful":
         return MVDT.faithful(lam)
-    raise FrameError(f"mode must be improved or faithful, got {mode!r}")
+    if mode != "improved":
+        raise FrameError(f"mode must be improved or faithful, got {mode!r}")
+    improved = MVDT.improved(lam, max_rms_arcsec=frame_max_rms_arcsec(camera), skip_ranks=FRAME_SKIP_RANKS,
+                             **FRAME_PROFILE)
+    if lam is not None or not cascade:
+        return improved
+    from .cascade import CascadeConfig
+
+    return Cascade(improved, CascadeConfig(stage1_reference="brightest" if brightness else "centre"))
+
+
+def _without_brightness(ident):
+    """``ident``, or for a cascade whose first stage ranks references by brightness the same cascade
+    ranking them centre-first (a batch without measured brightness)."""
+    if isinstance(ident, Cascade) and ident.config.stage1_reference == "brightest":
+        return replace(ident, config=replace(ident.config, stage1_reference="centre"))
+    return ident
 
 
 def _pad(n: int) -> int:
@@ -210,7 +228,8 @@ class Solver:
             valid[i, :len(f.xy_px)] = True
             if flux is not None:
                 flux[i, :len(f.xy_px)] = f.flux
-        sol = solve(self.identifier, db, xy, valid, camera=self.camera, flux=flux, key=self.seed)
+        ident = self.identifier if flux is not None else _without_brightness(self.identifier)
+        sol = solve(ident, db, xy, valid, camera=self.camera, flux=flux, key=self.seed)
         sol = jax.tree_util.tree_map(np.asarray, sol._replace(detail=None))
         cams = frame_cameras(sol, xy, valid, cat, self.camera, fit=self.identifier.family != "mvdt")
         elapsed = time.perf_counter() - t0

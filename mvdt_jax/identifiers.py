@@ -196,6 +196,10 @@ class Cascade:
     def mode(self) -> str:
         return "improved"
 
+    def with_options(self, **options) -> Cascade:
+        """This cascade with the improved identifier's options replaced (:meth:`MVDT.with_options`)."""
+        return replace(self, improved=self.improved.with_options(**options))
+
     def build_database(self, catalog, fov_deg: float, cache_dir=None):
         return self.improved.build_database(catalog, fov_deg, cache_dir)
 

@@ -293,19 +293,23 @@ def test_cli_unidentifiable_map_exit_0_all_minus_one(tmp_path, capsys):
 
 
 def test_cli_default_mode_is_improved(monkeypatch, tmp_path, capsys):
+    """The CLI's default identifier is improved MVDT-SI through the cascade (its labels)."""
+    from mvdt_jax import frames
+
     seen = []
-    real = mj.identify
+    real = frames.solve
 
-    def spy(*args, **kw):
-        seen.append(kw.get("mode"))
-        return real(*args, **kw)
+    def spy(identifier, *args, **kw):
+        seen.append(identifier)
+        return real(identifier, *args, **kw)
 
-    monkeypatch.setattr(mj.solvers, "identify", spy)  # the frame pipeline's MVDT-SI entry calls it
+    monkeypatch.setattr(frames, "solve", spy)  # the frame pipeline's one call into the identifier
     rc, out, err = run_cli(capsys, "identify", XINGTU01, "--fov", 12, "--width-px", 512, "--json")
     assert rc == 0, err
     assert err.strip() == ""  # no notice: improved mode exists, nothing falls back
     res = json.loads(out)
-    assert seen == ["improved"] and res["mode"] == "improved" and "mode_requested" not in res
+    assert len(seen) == 1 and isinstance(seen[0], mj.Cascade) and seen[0].improved.mode == "improved"
+    assert res["mode"] == "improved" and "mode_requested" not in res
     assert res["identified"] and res["n_identified"] == res["n_points"] == 15
 
 
