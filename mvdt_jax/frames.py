@@ -18,13 +18,15 @@ with a guessed answer.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from . import reasons
@@ -65,7 +67,8 @@ class Frame(NamedTuple):
     file: str = ""
 
 
-class FrameSolution(NamedTuple):
+@dataclass(frozen=True, eq=False)
+class FrameSolution:
     """One frame, identified or not.
 
     summary: JSON-ready dict (file, camera, catalog and depth, parity, identifier, counts, message,
@@ -73,9 +76,8 @@ class FrameSolution(NamedTuple):
         ``ra_deg``, ``dec_deg [N]`` (J2000 direction of each observed ray; NaN when not identified),
         ``residual_arcsec [N]`` (NaN on unlabelled points); ``att``: the frame's camera as a
         :class:`mvdt_jax.attitude.Attitude` (host arrays; ``None`` when not identified; for a mirrored
-        solution that of the mirror image); ``wcs``: a FITS TAN WCS header of the frame (``None`` when
-        not identified); ``cat``: the catalog; ``result``: this frame's row of the identifier's
-        :class:`mvdt_jax.Solution`.
+        solution that of the mirror image); ``cat``: the catalog; ``result``: this frame's row of the
+        identifier's :class:`mvdt_jax.Solution`; :attr:`wcs`: its FITS WCS header.
     """
 
     summary: dict
@@ -84,9 +86,15 @@ class FrameSolution(NamedTuple):
     dec_deg: np.ndarray
     residual_arcsec: np.ndarray
     att: object
-    wcs: object
     cat: object
     result: object
+    wcs_args: tuple | None = None  # (centre_px, camera, mirrored) of a solved frame
+
+    @functools.cached_property
+    def wcs(self):
+        """A FITS TAN WCS header of the frame (``None`` when not identified); made on first use: an
+        astropy header takes longer to build than the frame takes to identify."""
+        return None if self.wcs_args is None else frame_wcs(self.att, *self.wcs_args)
 
 
 def frame_max_rms_arcsec(camera: Camera) -> float:
@@ -230,7 +238,7 @@ class Solver:
                 flux[i, :len(f.xy_px)] = f.flux
         ident = self.identifier if flux is not None else _without_brightness(self.identifier)
         sol = solve(ident, db, xy, valid, camera=self.camera, flux=flux, key=self.seed)
-        sol = jax.tree_util.tree_map(np.asarray, sol._replace(detail=None))
+        sol = jax.device_get(sol._replace(detail=None))
         cams = frame_cameras(sol, xy, valid, cat, self.camera, fit=self.identifier.family != "mvdt")
         elapsed = time.perf_counter() - t0
         mode, lam = _describe(self.identifier)
@@ -294,32 +302,49 @@ def frame_cameras(sol, xy, valid, cat, camera: Camera, fit: bool = False):
     (mirrored ones flipped), each point's ray ``[N, 3]`` (J2000), the labels ``[N]`` (int64, -1 on
     padding) and the mirrored flag. The identifier's own camera (MVDT-SI reports it), or with ``fit`` (an
     identifier that reports labels only) a camera fitted here to its labels (one batched fit)."""
-    from .attitude import fit_attitude, pixels_to_rays
-    from .result import attitude_of
+    from .attitude import fit_attitude
 
     labels = np.where(valid, sol.labels, -1).astype(np.int64)
     mirrored = np.asarray(sol.mirrored, bool).reshape(-1)
     flip = np.where(mirrored[:, None], MIRROR_FLIP[None, :], 1.0).astype(np.float32)  # [B, 2]
     xy_fit = (xy * flip[:, None, :]).astype(np.float32)
-    width = float(camera.width_px)
+    width = np.float32(camera.width_px)
     if not fit:  # the identifier's camera
-        att = jax.vmap(attitude_of)(sol._replace(detail=None), flip)
-        fov = 2.0 * np.degrees(np.arctan(width / (2.0 * np.asarray(att.focal, np.float64))))
-        att = att._replace(ra_deg=np.asarray(sol.ra_deg), dec_deg=np.asarray(sol.dec_deg),
-                           roll_deg=np.asarray(sol.roll_deg), fov_deg=fov.astype(np.float32),
-                           n_used=np.asarray(sol.n_matched))
+        att, rays = _reported_cameras(sol._replace(detail=None), flip, xy_fit, width)
     else:  # labels only: fit the camera to them
         idx = cat.index_of(np.maximum(labels, 0))
         use = (labels >= 0) & (idx >= 0)
         v = np.where(use[..., None], cat.unit_vectors[np.maximum(idx, 0)], 0.0)
         centre = camera.centre
-        att = fit_attitude(xy_fit, v, use, width=width,
+        att = fit_attitude(xy_fit, v, use, width=float(width),
                            centre_xy=None if centre is None else np.asarray(centre)[None, :] * flip,
                            fit_centre=centre is None)
-    rays = np.asarray(pixels_to_rays(att, xy_fit), np.float64)
-    att = jax.tree_util.tree_map(np.asarray, att)
+        rays = _rays(att, xy_fit)
+    att, rays = jax.device_get((att, rays))
     atts = [jax.tree_util.tree_map(lambda a, i=i: a[i], att) for i in range(len(labels))]
-    return atts, rays, labels, mirrored
+    return atts, np.asarray(rays, np.float64), labels, mirrored
+
+
+@jax.jit
+def _reported_cameras(sol, flip, xy_fit, width):
+    """The cameras a :class:`~mvdt_jax.Solution` ``[B, ...]`` reports, as Attitudes in the solved frames
+    (with the fitted FOV across ``width``), and the rays of ``xy_fit [B, N, 2]``: one compiled program,
+    where eager array operations would cost more than the identification of a frame."""
+    from .attitude import pixels_to_rays
+    from .result import attitude_of
+
+    att = jax.vmap(attitude_of)(sol, flip)
+    fov = 2.0 * jnp.degrees(jnp.arctan(width / (2.0 * att.focal)))
+    att = att._replace(ra_deg=sol.ra_deg, dec_deg=sol.dec_deg, roll_deg=sol.roll_deg, fov_deg=fov,
+                       n_used=sol.n_matched)
+    return att, pixels_to_rays(att, xy_fit)
+
+
+@jax.jit
+def _rays(att, xy_fit):
+    from .attitude import pixels_to_rays
+
+    return pixels_to_rays(att, xy_fit)
 
 
 def catalog_stars_in_frame(att, cat, camera: Camera, mirrored: bool) -> int:
@@ -402,7 +427,7 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
     if not ok:
         labels = np.full(n, -1, np.int64)
         att = None
-    plausible = attitude = wcs = None
+    plausible = attitude = wcs_args = None
     if ok:
         att = att._replace(residual_arcsec=np.asarray(att.residual_arcsec[:n]))
         rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
@@ -437,7 +462,7 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
             "n_used": int(att.n_used),
             "mirrored": bool(mirrored),
         }
-        wcs = frame_wcs(att, centre_in, camera, mirrored)
+        wcs_args = (centre_in, camera, mirrored)
     summary = {
         "file": str(f.file),
         "catalog": catalog,
@@ -465,7 +490,7 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
     ref_index = int(one.ref_index)
     if ok and 0 <= ref_index < n:
         summary["reference"] = {"point_id": str(f.point_ids[ref_index]), "star_id": int(one.ref_star)}
-    return FrameSolution(summary, labels, ra, dec, resid, att, wcs, cat, one)
+    return FrameSolution(summary, labels, ra, dec, resid, att, cat, one, wcs_args)
 
 
 def frame_wcs(att, centre_px, camera: Camera, mirrored: bool):
