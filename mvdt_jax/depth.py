@@ -27,6 +27,14 @@ MAG_LIMIT_RANGE = (2.0, 12.0)  # what a given magnitude limit may be
 PRESET_FOV_TOLERANCE = 0.02  # a frame is a preset camera's when its size matches and its FOV is this close
 
 
+MAX_CATALOG_DEPTH = {"hipparcos": 8.5}  # beyond this the catalog is far from complete
+
+
+def max_catalog_depth(catalog: str) -> float:
+    """The deepest V limit worth using with ``catalog`` (``-inf`` for a catalog of a fixed depth)."""
+    return MAX_CATALOG_DEPTH.get(catalog, -np.inf)
+
+
 class DepthError(ValueError):
     """A bad catalog or magnitude limit; the message is one line for the user."""
 

@@ -31,7 +31,13 @@ import numpy as np
 
 from . import reasons
 from .camera import Camera, CameraError
-from .depth import DepthError, check_mag_limit, choose_mag_limit, load_frame_catalog
+from .depth import (
+    DepthError,
+    check_mag_limit,
+    choose_mag_limit,
+    load_frame_catalog,
+    max_catalog_depth,
+)
 from .geometry import unit_to_radec
 from .identifiers import MVDT, Cascade, Identifier, solve
 from .parity import MIRROR_FLIP
@@ -51,6 +57,11 @@ FRAME_SKIP_RANKS = 7
 MAX_FALSE_ALARM = 1e-4
 CHANCE_RADIUS_RMS = 3.0  # a chance coincidence: a point within this many residual RMS of a star ...
 CHANCE_RADIUS_MIN_PX = 1.0  # ... and at least this many pixels
+# a frame left unidentified at the chosen depth is tried again these steps (V mag) deeper / shallower:
+# the density rule sees a frame's count, not how many of its detections are stars the catalog holds
+RETRY_STEPS_MAG = (0.5, -0.5, 1.0)
+MIN_RETRY_MAG = 5.0
+RETRY_BUDGET_S = 20.0
 
 
 class FrameError(ValueError):
@@ -125,6 +136,12 @@ def frame_identifier(camera: Camera, mode: str = "improved", lam: int | None = N
     return Cascade(improved, CascadeConfig(stage1_reference="brightest" if brightness else "centre"))
 
 
+def _attempt(s: FrameSolution) -> dict:
+    """What one depth gave a frame, for its summary's ``depths_tried``."""
+    return {"mag_limit": s.summary["mag_limit"], "rule": s.summary["mag_limit_rule"],
+            "identified": s.summary["identified"], "message": s.summary["message"]}
+
+
 def _without_brightness(ident):
     """``ident``, or for a cascade whose first stage ranks references by brightness the same cascade
     ranking them centre-first (a batch without measured brightness)."""
@@ -166,6 +183,8 @@ class Solver:
             or ``None``/``"auto"``: :func:`mvdt_jax.depth.choose_mag_limit` of the batch's median number
             of points (a database per depth, kept).
         seed: the identifier's random choices (MVDT-SI faithful mode: references when ``N > lam``).
+        retry_budget_s: with an automatic depth, how long frames left unidentified may be tried again at
+            other depths (seconds since the call began; a new depth builds, or loads, its database).
         capacity: static point capacity (default: the next power of two >= the largest frame, at
             least 16); a frame with more points keeps its ``capacity`` brightest where fluxes are given,
             and raises otherwise.
@@ -174,7 +193,8 @@ class Solver:
     """
 
     def __init__(self, camera: Camera, *, identifier: Identifier | None = None, catalog: str = "hipparcos",
-                 mag_limit=None, seed: int = 0, capacity: int | None = None, database_cache="auto"):
+                 mag_limit=None, seed: int = 0, capacity: int | None = None, database_cache="auto",
+                 retry_budget_s: float = RETRY_BUDGET_S):
         if not isinstance(camera, Camera):
             raise FrameError(f"camera must be a mvdt_jax.Camera, got {type(camera).__name__}")
         if not camera.has_frame or camera.horizontal_fov_deg is None:
@@ -185,6 +205,9 @@ class Solver:
         self.camera = camera
         self.identifier = frame_identifier(camera) if identifier is None else identifier
         self.catalog, self.seed, self.capacity, self.database_cache = catalog, seed, capacity, database_cache
+        if not (isinstance(retry_budget_s, int | float) and retry_budget_s >= 0):
+            raise FrameError(f"retry_budget_s must be a number >= 0, got {retry_budget_s!r}")
+        self.retry_budget_s = float(retry_budget_s)
         try:
             self.mag_limit = check_mag_limit(catalog, mag_limit)
         except DepthError as exc:
@@ -218,13 +241,41 @@ class Solver:
         return self.solve_many([frame])[0]
 
     def solve_many(self, frames: Sequence[Frame]) -> list[FrameSolution]:
-        """Identify ``frames`` (one call of the identifier for all) -> one :class:`FrameSolution` each."""
+        """Identify ``frames`` -> one :class:`FrameSolution` each: one call of the identifier for all at
+        the depth :meth:`depth` chooses; then, with an automatic depth, the frames left unidentified are
+        tried again deeper and shallower (:data:`RETRY_STEPS_MAG`) while ``retry_budget_s`` lasts. Each
+        summary lists what was tried (``depths_tried``)."""
         frames = [self._trim(f) for f in _check_frames(frames)]
         if not frames:
             return []
         t0 = time.perf_counter()
+        depth, rule = self.depth([len(f.xy_px) for f in frames])
+        out = self._solve_at(frames, depth, rule)
+        tried = [[_attempt(s)] for s in out]
+        for step in (RETRY_STEPS_MAG if rule not in ("given", "fixed") else ()):
+            todo = [i for i, s in enumerate(out)
+                    if not s.summary["identified"] and len(frames[i].xy_px) >= MIN_POINTS]
+            d = depth + step
+            if not todo or not MIN_RETRY_MAG <= d <= max_catalog_depth(self.catalog):
+                continue
+            if time.perf_counter() - t0 > self.retry_budget_s:
+                for i in todo:
+                    out[i].summary["notes"].append(f"not retried at other depths: the "
+                                                   f"{self.retry_budget_s:g} s budget is spent")
+                break
+            again = self._solve_at([frames[i] for i in todo], d, f"retry {step:+g} from {depth:g}")
+            for i, s in zip(todo, again, strict=True):
+                tried[i].append(_attempt(s))
+                if s.summary["identified"]:
+                    out[i] = s
+        for s, t in zip(out, tried, strict=True):
+            s.summary["depths_tried"] = t
+        return out
+
+    def _solve_at(self, frames: list, depth, depth_rule: str) -> list[FrameSolution]:
+        """``frames`` identified in one call of the identifier with the catalog at ``depth``."""
+        t0 = time.perf_counter()
         counts = np.array([len(f.xy_px) for f in frames])
-        depth, depth_rule = self.depth(counts)
         cat, db = self.database(depth)
         cap = _pad(int(counts.max())) if self.capacity is None else self.capacity
         b = len(frames)
@@ -570,4 +621,4 @@ def with_camera(solver: Solver, **fields) -> Solver:
     """``solver`` for a camera with ``fields`` replaced (the same identifier, catalog and depth)."""
     return Solver(replace(solver.camera, **fields), identifier=solver.identifier, catalog=solver.catalog,
                   mag_limit=solver.mag_limit, seed=solver.seed, capacity=solver.capacity,
-                  database_cache=solver.database_cache)
+                  database_cache=solver.database_cache, retry_budget_s=solver.retry_budget_s)
