@@ -35,6 +35,9 @@ MAX_PIXELS = 100_000_000  # larger frames are refused before decoding (memory: 4
 FITS_SUFFIXES = (".fits", ".fit", ".fts")
 TIFF_SUFFIXES = (".tif", ".tiff")
 LUMA_RGB = (0.299, 0.587, 0.114)  # ITU-R BT.601 weights, as Pillow's convert("L")
+# the first bytes of each format: a file that does not start so is another kind, not a damaged one
+MAGIC = {".png": b"\x89PNG\r\n\x1a\n", ".jpg": b"\xff\xd8\xff", ".jpeg": b"\xff\xd8\xff", ".gif": b"GIF8",
+         ".bmp": b"BM"}
 REJECT_REASONS = ("faint", "hot_pixel", "saturated", "edge", "beyond_max_sources")
 
 # sep's default 3x3 detection filter; normalised so that a filtered frame keeps the data's units
@@ -182,7 +185,10 @@ def read_image(path) -> np.ndarray:
         if reader is _read_raster and not _known_raster(last):
             raise ImageError(f"{name}: unknown image format (expected TIFF, PNG, JPEG or FITS): "
                              f"{_reason(exc)}") from None
-        raise ImageError(f"{name}: cannot read as {kind}: {_reason(exc)}") from None
+        magic = MAGIC.get(last)
+        if magic is not None and not head.startswith(magic):
+            raise ImageError(f"{name}: not a {kind} file (its content does not start as one does)") from None
+        raise ImageError(f"{name}: cannot read as {kind} (damaged or truncated?): {_reason(exc)}") from None
     return _to_frame(name, np.asarray(data))
 
 

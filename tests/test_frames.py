@@ -129,6 +129,42 @@ def test_cli_image_plot_blank_and_mirrored_images(tmp_path, capsys, star_images)
     assert all(s["star_id"] == -1 for s in res["stars"])
 
 
+@pytest.mark.slow
+def test_cli_bad_images_one_line_each_and_the_batch_goes_on(tmp_path, capsys, star_images):
+    """Every kind of bad image in one batch beside a good one: an unreadable file is one error line (exit
+    status 2 at the end), a readable image without stars says "no stars found", and the good frame is
+    still identified."""
+    import imageio.v3 as iio
+
+    rng = np.random.default_rng(9)
+    good = star_images[0][0]
+    png = iio.imwrite("<bytes>", rng.integers(0, 256, (64, 64), dtype=np.uint8), extension=".png")
+    files = {"empty.png": b"", "text.png": b"this is not an image\n", "truncated.png": png[:len(png) // 2]}
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    readable = {"black.png": np.zeros((H_PX, W_PX), np.uint8),
+                "saturated.png": np.full((H_PX, W_PX), 255, np.uint8),
+                "tiny.png": np.full((2, 2), 7, np.uint8),
+                "noise.png": rng.integers(0, 256, (H_PX, W_PX), dtype=np.uint8),
+                "rgb_noise.png": rng.integers(0, 256, (H_PX, W_PX, 3), dtype=np.uint8)}
+    for name, img in readable.items():
+        iio.imwrite(tmp_path / name, img)
+    paths = [str(tmp_path / n) for n in (*files, *readable)] + [str(good)]
+    rc = cli.main(["identify", *paths, "--catalog", "contest2019", "--fov", "12", "--json"])
+    out, err = capsys.readouterr()
+    assert rc == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == len(files) and all(line.startswith("error: ") for line in lines)
+    for name in files:
+        assert sum(name in line for line in lines) == 1
+    docs = {Path(d["file"]).name: d for d in json.loads(out)}
+    assert set(docs) == set(readable) | {good.name}
+    for name in ("black.png", "saturated.png", "tiny.png"):
+        assert not docs[name]["identified"] and "no stars found" in docs[name]["message"]
+    assert not docs["noise.png"]["identified"] and not docs["rgb_noise.png"]["identified"]
+    assert docs[good.name]["identified"]
+
+
 def test_cli_version_and_output_checked_first(tmp_path, capsys, star_images):
     with pytest.raises(SystemExit) as exc:
         cli.main(["--version"])

@@ -216,11 +216,17 @@ def test_read_errors(tmp_path, monkeypatch):
     (tmp_path / "empty.tiff").write_bytes(b"")
     _one_line_error(tmp_path / "empty.tiff", "empty")
     rng = np.random.default_rng(0)
-    for name in ("noise.png", "noise.tiff", "noise.fits", "noise.jpg"):
+    for name in ("noise.tiff", "noise.fits"):
         (tmp_path / name).write_bytes(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes())
         _one_line_error(tmp_path / name, "cannot read as")
+    for name, kind in (("noise.png", "PNG"), ("noise.jpg", "JPG")):  # not what the name says
+        (tmp_path / name).write_bytes(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes())
+        _one_line_error(tmp_path / name, f"not a {kind} file")
     (tmp_path / "text.png").write_text("point_id,x_px,y_px\n1,2,3\n")
-    _one_line_error(tmp_path / "text.png", "cannot read as PNG")
+    _one_line_error(tmp_path / "text.png", "not a PNG file")
+    good = iio.imwrite("<bytes>", rng.integers(0, 256, (64, 64), dtype=np.uint8), extension=".png")
+    (tmp_path / "truncated.png").write_bytes(good[:len(good) // 2])  # a PNG, cut short
+    _one_line_error(tmp_path / "truncated.png", "cannot read as PNG (damaged or truncated?)")
     (tmp_path / "noise.xyz").write_bytes(rng.integers(0, 256, 4096, dtype=np.uint8).tobytes())
     _one_line_error(tmp_path / "noise.xyz", "unknown image format")
     # 3-D data that is not RGB(A)
