@@ -30,7 +30,15 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, compile_cache
-from .frames import Frame, FrameError, Solver, frame_camera, frame_identifier, guess_frame_size
+from .frames import (
+    DEFAULT_FOV_RANGE_DEG,
+    Frame,
+    FrameError,
+    Solver,
+    check_fov_range,
+    frame_camera,
+    guess_frame_size,
+)
 from .io import CentroidFileError, identification_rows, read_centroid_table
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg", ".bmp", ".gif", ".fits", ".fit", ".fts",
@@ -194,7 +202,10 @@ def _camera_for(item: Loaded, args) -> tuple:
         if centre is None and (w, h) == (item.contest.width_px, item.contest.height_px):
             centre = item.contest.centre_px
     try:
-        cam = frame_camera(float(args.fov), int(w), int(h), centre_px=centre, parity=parity or "physical",
+        fov = args.fov if isinstance(args.fov, float) else None  # None: searched over a range
+        if fov is None and item.contest is not None:
+            fov = item.contest.fov_deg
+        cam = frame_camera(fov, int(w), int(h), centre_px=centre, parity=parity or "physical",
                            fit_centre=bool(args.fit_centre))
     except FrameError as exc:
         raise CliError(str(exc)) from None
@@ -254,7 +265,9 @@ def _rows(sol, item, with_file: bool, with_flux: bool) -> list:
 
 def _summary_lines(s, many: bool) -> list[str]:
     depth = "" if s["mag_limit"] is None else f" V<={s['mag_limit']:g} ({s['mag_limit_rule']})"
-    lines = [f"{s['file']}: {s['n_points']} points, catalog {s['catalog']}{depth}, FOV {s['fov_deg']:g} deg, "
+    fov = (f"FOV {s['fov_deg']:g} deg" if s["fov_deg"] is not None else
+           "FOV searched over {:g}:{:g} deg".format(*s["fov_searched_deg"]))
+    lines = [f"{s['file']}: {s['n_points']} points, catalog {s['catalog']}{depth}, {fov}, "
              f"frame {s['width_px']} x {s['height_px']} px, parity {s['parity']}, mode {s['mode']}, "
              f"lambda {s['lam']}", s["message"]]
     a = s["attitude"]
@@ -350,9 +363,10 @@ def _identify(args) -> int:
     for (cam, catalog), members in _progress(groups.items(), len(groups), show and len(groups) > 1,
                                              "solving"):
         try:
-            solver = Solver(cam, identifier=frame_identifier(cam, args.mode, lam), catalog=catalog,
-                            mag_limit=args.mag_limit, seed=args.seed,
-                            database_cache=None if args.no_cache else "auto")
+            fov_range = args.fov if isinstance(args.fov, tuple) else None
+            solver = Solver(cam, mode=args.mode, lam=lam, catalog=catalog, mag_limit=args.mag_limit,
+                            seed=args.seed, database_cache=None if args.no_cache else "auto",
+                            fov_range_deg=fov_range if cam.fov_deg is None else None)
             sols = solver.solve_many([it.frame for it, _ in members])
         except FrameError as exc:
             raise CliError(str(exc)) from None
@@ -436,6 +450,17 @@ def _write_outputs(solved, args, many: bool) -> None:
 # --------------------------------------------------------------------------- entry point
 
 
+def _fov(text):
+    """``--fov``: degrees, or ``LO:HI`` (a range to search)."""
+    try:
+        if ":" in str(text):
+            lo, hi = (float(x) for x in str(text).split(":"))
+            return check_fov_range((lo, hi))
+        return float(text)
+    except (ValueError, FrameError) as exc:
+        raise argparse.ArgumentTypeError(f"must be degrees or a range LO:HI, got {text!r} ({exc})") from None
+
+
 def _mag_limit(text):
     if str(text).lower() == "auto":
         return "auto"
@@ -493,8 +518,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="catalog depth, V (hipparcos only; default auto: for a camera preset's frame size "
                         "and FOV the depth measured best for it, else the depth whose star density matches "
                         "the frames' number of points)")
-    i.add_argument("--fov", type=float, required=True, help="horizontal field of view in degrees (across "
-                                                              "the frame width)")
+    i.add_argument("--fov", type=_fov, default=None, help="horizontal field of view in degrees across the "
+                   "frame width, or a range LO:HI to search (default: searched over "
+                   f"{DEFAULT_FOV_RANGE_DEG[0]:g}:{DEFAULT_FOV_RANGE_DEG[1]:g}; the fitted FOV is reported)")
     i.add_argument("--width-px", type=int, default=None, help="frame width in pixels (default: the image's, "
                    "a saved centroid file's, or guessed from the points)")
     i.add_argument("--height-px", type=int, default=None, help="frame height in pixels (as --width-px; a "

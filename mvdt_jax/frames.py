@@ -62,6 +62,8 @@ CHANCE_RADIUS_MIN_PX = 1.0  # ... and at least this many pixels
 RETRY_STEPS_MAG = (0.5, -0.5, 1.0)
 MIN_RETRY_MAG = 5.0
 RETRY_BUDGET_S = 20.0
+DEFAULT_FOV_RANGE_DEG = (4.0, 32.0)  # searched when a frame's FOV is not given
+FOV_STEP = math.sqrt(2.0)  # ratio of the FOVs the search tries
 
 
 class FrameError(ValueError):
@@ -136,6 +138,29 @@ def frame_identifier(camera: Camera, mode: str = "improved", lam: int | None = N
     return Cascade(improved, CascadeConfig(stage1_reference="brightest" if brightness else "centre"))
 
 
+def check_fov_range(fov_range_deg) -> tuple[float, float]:
+    """``(lo, hi)`` degrees, ``0 < lo <= hi < 90``, or a one-line :class:`FrameError`."""
+    try:
+        lo, hi = (float(x) for x in fov_range_deg)
+    except (TypeError, ValueError):
+        raise FrameError(f"the FOV range must be two numbers (lo, hi) in degrees, got "
+                         f"{fov_range_deg!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi < 90):
+        raise FrameError(f"the FOV range must satisfy 0 < lo <= hi < 90 degrees, got {lo:g}:{hi:g}")
+    return lo, hi
+
+
+def fov_ladder(lo: float, hi: float) -> list[float]:
+    """The FOVs (degrees) a search of ``[lo, hi]`` tries: a geometric ladder of ratio
+    :data:`FOV_STEP` from ``hi`` down to below ``lo`` (a database built for a FOV ``F`` holds every
+    neighbourhood a frame of a FOV down to ``F / FOV_STEP`` needs), tried from the middle outwards,
+    where most cameras are."""
+    steps = max(1, math.ceil(math.log(hi / lo) / math.log(FOV_STEP) - 1e-9))
+    ladder = [hi / FOV_STEP**j for j in range(steps)] if hi > lo else [hi]
+    mid = math.sqrt(lo * hi)
+    return sorted(ladder, key=lambda f: abs(math.log(f / mid)))
+
+
 def _attempt(s: FrameSolution) -> dict:
     """What one depth gave a frame, for its summary's ``depths_tried``."""
     return {"mag_limit": s.summary["mag_limit"], "rule": s.summary["mag_limit_rule"],
@@ -175,10 +200,13 @@ class Solver:
     ``solver.solve_many(frames)`` (one batched call).
 
     Args:
-        camera: the :class:`~mvdt_jax.Camera` (frame size and FOV needed; its optical centre,
-            ``fit_centre`` and parity are shared by the frames).
-        identifier: any registered identifier (:mod:`mvdt_jax.identifiers`); default
-            :func:`frame_identifier` of the camera (improved MVDT-SI for frames).
+        camera: the :class:`~mvdt_jax.Camera` (the frame size needed; its optical centre, ``fit_centre``
+            and parity are shared by the frames). Without a FOV (or focal length) the FOV is searched
+            over ``fov_range_deg`` (default :data:`DEFAULT_FOV_RANGE_DEG`; :func:`fov_ladder`) and each
+            solution reports the FOV it fitted.
+        identifier: any registered identifier (:mod:`mvdt_jax.identifiers`), used as it is; default
+            :func:`frame_identifier` of the camera in ``mode`` (``"improved"``: MVDT-SI for frames through
+            the cascade, or with ``lam`` references; ``"faithful"``: the paper).
         catalog: ``"hipparcos"`` or ``"contest2019"``; mag_limit: the catalog depth (V) for hipparcos,
             or ``None``/``"auto"``: :func:`mvdt_jax.depth.choose_mag_limit` of the batch's median number
             of points (a database per depth, kept).
@@ -192,18 +220,31 @@ class Solver:
             not kept; :mod:`mvdt_jax.database_cache`).
     """
 
-    def __init__(self, camera: Camera, *, identifier: Identifier | None = None, catalog: str = "hipparcos",
-                 mag_limit=None, seed: int = 0, capacity: int | None = None, database_cache="auto",
-                 retry_budget_s: float = RETRY_BUDGET_S):
+    def __init__(self, camera: Camera, *, identifier: Identifier | None = None, mode: str = "improved",
+                 lam: int | None = None, catalog: str = "hipparcos", mag_limit=None, seed: int = 0,
+                 capacity: int | None = None, database_cache="auto", retry_budget_s: float = RETRY_BUDGET_S,
+                 fov_range_deg=None, _fov_known: bool = True):
         if not isinstance(camera, Camera):
             raise FrameError(f"camera must be a mvdt_jax.Camera, got {type(camera).__name__}")
-        if not camera.has_frame or camera.horizontal_fov_deg is None:
-            raise FrameError("a frame's camera needs its size (width_px, height_px) and its FOV (fov_deg)")
+        if not camera.has_frame:
+            raise FrameError("a frame's camera needs its size (width_px, height_px)")
+        self.fov_range_deg = None
+        if camera.horizontal_fov_deg is None:  # the FOV is searched (MVDT-SI's features are scale-free)
+            self.fov_range_deg = check_fov_range(DEFAULT_FOV_RANGE_DEG if fov_range_deg is None
+                                                 else fov_range_deg)
+        elif fov_range_deg is not None:
+            raise FrameError("give the camera's FOV or a range to search, not both")
+        self._fov_known = bool(_fov_known)
+        self._bands: dict = {}
         if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int)
                                      or capacity < MIN_POINTS):
             raise FrameError(f"capacity must be an integer >= {MIN_POINTS}, got {capacity!r}")
         self.camera = camera
-        self.identifier = frame_identifier(camera) if identifier is None else identifier
+        if identifier is not None and (mode, lam) != ("improved", None):
+            raise FrameError("give an identifier or the default identifier's mode and lam, not both")
+        self._identifier_given, self.mode, self.lam = identifier, mode, lam
+        self.identifier = (identifier if identifier is not None else
+                           frame_identifier(camera, mode, lam) if self.fov_range_deg is None else None)
         self.catalog, self.seed, self.capacity, self.database_cache = catalog, seed, capacity, database_cache
         if not (isinstance(retry_budget_s, int | float) and retry_budget_s >= 0):
             raise FrameError(f"retry_budget_s must be a number >= 0, got {retry_budget_s!r}")
@@ -248,6 +289,8 @@ class Solver:
         frames = [self._trim(f) for f in _check_frames(frames)]
         if not frames:
             return []
+        if self.fov_range_deg is not None:
+            return self._search_fov(frames)
         t0 = time.perf_counter()
         depth, rule = self.depth([len(f.xy_px) for f in frames])
         out = self._solve_at(frames, depth, rule)
@@ -272,6 +315,42 @@ class Solver:
             s.summary["depths_tried"] = t
         return out
 
+    def _search_fov(self, frames: list) -> list[FrameSolution]:
+        """Frames of a camera whose FOV is not known: solved in turn with the FOVs of
+        :func:`fov_ladder` over the range (each a camera of that FOV, the identifier not told the focal
+        length), every frame keeping the first identified solution, whose fitted FOV it reports."""
+        t0 = time.perf_counter()
+        out: list = [None] * len(frames)
+        tried: list = [[] for _ in frames]
+        for fov in fov_ladder(*self.fov_range_deg):
+            todo = [i for i, s in enumerate(out) if s is None or not s.summary["identified"]]
+            if not todo:
+                break
+            if time.perf_counter() - t0 > self.retry_budget_s and all(out[i] is not None for i in todo):
+                for i in todo:
+                    out[i].summary["notes"].append(f"FOV search stopped: the {self.retry_budget_s:g} s "
+                                                   "budget is spent")
+                break
+            band = self._band(fov)
+            for i, sol in zip(todo, band.solve_many([frames[i] for i in todo]), strict=True):
+                tried[i] += [dict(t, fov_deg=round(fov, 3)) for t in sol.summary["depths_tried"]]
+                if out[i] is None or sol.summary["identified"]:
+                    out[i] = sol
+        for s, t in zip(out, tried, strict=True):
+            s.summary["depths_tried"] = t
+            s.summary["fov_searched_deg"] = list(self.fov_range_deg)
+        return out
+
+    def _band(self, fov: float) -> Solver:
+        """The solver of one FOV of the search: a camera of that FOV whose identifier is not told it."""
+        if fov not in self._bands:
+            cam = replace(self.camera, fov_deg=fov)
+            self._bands[fov] = Solver(cam, identifier=self._identifier_given, mode=self.mode, lam=self.lam,
+                                      catalog=self.catalog, mag_limit=self.mag_limit, seed=self.seed,
+                                      capacity=self.capacity, database_cache=self.database_cache,
+                                      retry_budget_s=self.retry_budget_s, _fov_known=False)
+        return self._bands[fov]
+
     def _solve_at(self, frames: list, depth, depth_rule: str) -> list[FrameSolution]:
         """``frames`` identified in one call of the identifier with the catalog at ``depth``."""
         t0 = time.perf_counter()
@@ -288,14 +367,16 @@ class Solver:
             if flux is not None:
                 flux[i, :len(f.xy_px)] = f.flux
         ident = self.identifier if flux is not None else _without_brightness(self.identifier)
-        sol = solve(ident, db, xy, valid, camera=self.camera, flux=flux, key=self.seed)
+        told = self.camera if self._fov_known else self.camera.told(focal=False)
+        sol = solve(ident, db, xy, valid, camera=told, flux=flux, key=self.seed)
         sol = jax.device_get(sol._replace(detail=None))
         cams = frame_cameras(sol, xy, valid, cat, self.camera, fit=self.identifier.family != "mvdt")
         elapsed = time.perf_counter() - t0
         mode, lam = _describe(self.identifier)
         rejects = not (self.identifier.family == "mvdt" and mode == "faithful")
         context = dict(camera=self.camera, cat=cat, catalog=self.catalog, depth=depth, depth_rule=depth_rule,
-                       mode=mode, lam=lam, rejects_chance=rejects, time_s=elapsed / b)
+                       mode=mode, lam=lam, rejects_chance=rejects, time_s=elapsed / b,
+                       fov_known=self._fov_known)
         out = []
         for i, f in enumerate(frames):
             n = len(f.xy_px)
@@ -441,7 +522,8 @@ def _unidentified_message(n: int, n_labelled: int, reason: int, rejects_chance: 
 
 
 def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera: Camera, cat, catalog, depth,
-                    depth_rule, mode, lam, rejects_chance: bool, time_s) -> FrameSolution:
+                    depth_rule, mode, lam, rejects_chance: bool, time_s, fov_known: bool = True
+                    ) -> FrameSolution:
     """Summary and outputs of one frame after the batched identification."""
     n = len(f.xy_px)
     labels = np.asarray(labels, np.int64)
@@ -464,7 +546,10 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
                                          float(camera.width_px) * float(camera.height))
     # an identifier that rejects doubtful solutions rejects one that could be chance; faithful MVDT-SI
     # (the paper, which rejects nothing) keeps it and flags it implausible
-    if chance is not None and chance > MAX_FALSE_ALARM and rejects_chance:
+    if not fov_known and chance is not None and rms_px > MAX_RMS_PX and rejects_chance:
+        # the identifier's residual limit was that of the FOV tried, not of the one fitted
+        message = f"not identified: residual RMS {rms_px:.2f} px is above {MAX_RMS_PX:g} px"
+    elif chance is not None and chance > MAX_FALSE_ALARM and rejects_chance:
         message = (f"not identified: {n_labelled} matches at {rms_px:.2f} px RMS among {n_cat} catalog stars "
                    f"in the frame could be chance (false-alarm probability {chance:.1e} > "
                    f"{MAX_FALSE_ALARM:g})")
@@ -483,14 +568,14 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
         att = att._replace(residual_arcsec=np.asarray(att.residual_arcsec[:n]))
         rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
         fov_dev = float(att.fov_deg) / float(camera.horizontal_fov_deg) - 1.0
-        plausible = (rms_px <= WARN_RMS_PX and abs(fov_dev) <= WARN_FOV_DEVIATION
+        plausible = (rms_px <= WARN_RMS_PX and (abs(fov_dev) <= WARN_FOV_DEVIATION or not fov_known)
                      and chance <= MAX_FALSE_ALARM)
         if chance > MAX_FALSE_ALARM:
             notes.append(f"{n_labelled} matches at {rms_px:.2f} px RMS could be chance (false-alarm "
                          f"probability {chance:.1e}): the labels are probably wrong")
         if rms_px > WARN_RMS_PX:
             notes.append(f"residual RMS {rms_px:.1f} px is large: some labels are probably wrong")
-        if abs(fov_dev) > WARN_FOV_DEVIATION:
+        if fov_known and abs(fov_dev) > WARN_FOV_DEVIATION:
             notes.append(f"the fitted FOV {float(att.fov_deg):.3f} deg differs from the given "
                          f"{camera.horizontal_fov_deg:g} by {100 * fov_dev:+.1f} %: the labels are probably "
                          "wrong (or the frame width is)")
@@ -520,7 +605,7 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
         "mag_limit": depth,
         "mag_limit_rule": depth_rule,
         "n_catalog_stars": int(len(cat)),
-        "fov_deg": float(camera.horizontal_fov_deg),
+        "fov_deg": float(camera.horizontal_fov_deg) if fov_known else None,
         "width_px": int(camera.width_px),
         "height_px": int(camera.height),
         "parity": camera.parity,
@@ -617,8 +702,3 @@ def unidentified_reason(summary: dict, best_match: dict | None = None, evidence:
     return "; ".join(parts)
 
 
-def with_camera(solver: Solver, **fields) -> Solver:
-    """``solver`` for a camera with ``fields`` replaced (the same identifier, catalog and depth)."""
-    return Solver(replace(solver.camera, **fields), identifier=solver.identifier, catalog=solver.catalog,
-                  mag_limit=solver.mag_limit, seed=solver.seed, capacity=solver.capacity,
-                  database_cache=solver.database_cache, retry_budget_s=solver.retry_budget_s)
