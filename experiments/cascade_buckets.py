@@ -56,9 +56,9 @@ def main(argv=None) -> Path:
     import jax.monitoring as monitoring
 
     import mvdt_jax as mj
-    from experiments.bench.cascade import CENTRE_PX, sensor_frames
-    from experiments.bench.config import _table
-    from experiments.bench.machine import machine_info
+    from experiments.perf.cascade import CENTRE_PX, sensor_frames
+    from experiments.perf.config import _table
+    from experiments.perf.machine import machine_info
     from mvdt_jax.cascade import CascadeConfig, identify_cascade, stage1_sizes
 
     compile_s = collections.Counter()

@@ -10,7 +10,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from experiments import bench
+from experiments import perf
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -36,9 +36,9 @@ def _md_tables(text):
 
 @pytest.mark.slow
 def test_smoke_run_writes_parsable_tables(tmp_path):
-    bench.main(["--preset", "smoke", "--out", str(tmp_path)])
+    perf.main(["--preset", "smoke", "--out", str(tmp_path)])
     df = pd.read_csv(tmp_path / "tables" / "perf.csv")
-    assert list(df.columns) == list(bench.CSV_FIELDS)
+    assert list(df.columns) == list(perf.CSV_FIELDS)
     assert set(df.section) >= {"paper", "resources", "limit", "scaling", "run"}
     vals = pd.to_numeric(df.value, errors="coerce")
     assert vals.notna().all(), df[vals.isna()]
@@ -76,26 +76,26 @@ def test_smoke_run_writes_parsable_tables(tmp_path):
 
 
 def test_helpers():
-    assert bench._fmt(None) == "–" and bench._fmt(1234) == "1,234" and bench._fmt(0.012345) == "0.0123"
-    assert bench._fmt(float("inf")) == "inf" and bench._fmt("x") == "x" and bench._fmt(True) == "yes"
-    c = bench.analytic_counts(n=20, r=20, v=2, w=16, m=30, t=8, k=100)
+    assert perf._fmt(None) == "–" and perf._fmt(1234) == "1,234" and perf._fmt(0.012345) == "0.0123"
+    assert perf._fmt(float("inf")) == "inf" and perf._fmt("x") == "x" and perf._fmt(True) == "yes"
+    c = perf.analytic_counts(n=20, r=20, v=2, w=16, m=30, t=8, k=100)
     assert set(c) == {"nearest neighbours", "features", "window search", "verification", "attitude"}
     assert all(x["flops"] > 0 and x["bytes"] > 0 and math.isfinite(x["flops"]) for x in c.values())
     # strip 0 = every guide neighbour: more work than a strip of 8
     assert (
-        bench.analytic_counts(20, 20, 2, 16, 30, 0, 100)["verification"]["flops"] > c["verification"]["flops"]
+        perf.analytic_counts(20, 20, 2, 16, 30, 0, 100)["verification"]["flops"] > c["verification"]["flops"]
     )
     # improved mode: 3 candidates per query and relabel rounds cost more
-    ci = bench.analytic_counts(20, 20, 2, 16, 30, 8, 100, cand=3, refine_rounds=2, one_to_one=True)
+    ci = perf.analytic_counts(20, 20, 2, 16, 30, 8, 100, cand=3, refine_rounds=2, one_to_one=True)
     assert ci["verification"]["flops"] > 3 * c["verification"]["flops"] - 1
     assert ci["attitude"]["flops"] > c["attitude"]["flops"]
     import jax.numpy as jnp
 
-    m = bench.measure(lambda: jnp.ones(3) + 1, repeats=3, max_repeats=3)
+    m = perf.measure(lambda: jnp.ones(3) + 1, repeats=3, max_repeats=3)
     assert len(m["times"]) == 3 and m["compile_s"] >= 0 and m["median_s"] > 0
     with pytest.raises(ValueError):
-        bench.BenchConfig.preset("nope")
-    cfg = bench.config_from_args(bench.parse_args(["--quick", "--skip", "peer", "--fovs", "16"]))
+        perf.BenchConfig.preset("nope")
+    cfg = perf.config_from_args(perf.parse_args(["--quick", "--skip", "peer", "--fovs", "16"]))
     assert cfg.name == "quick" and not cfg.peer and cfg.fovs == (16.0,)
 
 
@@ -103,7 +103,7 @@ def test_summary_has_the_cascade_targets():
     """perf.md's summary pairs the default cascade with tetra3rs on the same frames (same FOV and note)
     and judges issue 14's targets from the rows, not from constants: a ratio under 2 and a map success
     under tetra3rs's are "no", the latency is judged against 0.2 ms."""
-    res = bench.Results()
+    res = perf.Results()
     note = "sigma=2 phi=2"
     kw = dict(fov=12.0, protocol="sensor", note=note)
     res.add("cascade", "cascade default", "maps_per_s", 1500.0, "1/s", mode="improved", **kw)
@@ -115,7 +115,7 @@ def test_summary_has_the_cascade_targets():
     res.add("cascade", "cascade default", "wrong_id_rate", 0.0, **kw)
     res.add("cascade", "tetra3rs brightest (1 process)", "map_success", 0.85, **kw)
     res.add("cascade", "cascade default", "latency_ms", 0.15, "ms", fov=12.0, protocol="sensor")
-    rows = {r[0]: r for r in _md_tables(bench.summary(res))[0][1:]}
+    rows = {r[0]: r for r in _md_tables(perf.summary(res))[0][1:]}
     ratio = rows["improved cascade throughput / tetra3rs (brightest, 1 process), sensor 12°, σ=2 φ=2"]
     assert ratio[2].startswith("1.50× (1,500 against 1,000") and ratio[3] == "**no**"
     quality = rows["cascade labels = λ=N, map success, wrong-ID, sensor 12°, σ=2 φ=2"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]  # the repository (experiments/bench/config.py)
+ROOT = Path(__file__).resolve().parents[2]  # the repository (experiments/perf/config.py)
 
 PAPER_TIME_S = {(12.0, 10): 0.102, (12.0, None): 0.285, (16.0, 10): 0.112, (16.0, None): 0.483}
 PAPER_DB_BYTES = 0.44e6  # "0.44 MB" (read as 10^6 bytes; 0.44 MiB would be 461,373 bytes)

@@ -1,4 +1,4 @@
-"""Performance benchmark of MVDT-SI (project issue 6): everything measured side by side in ONE run.
+"""Performance benchmark of MVDT-SI: everything measured side by side in ONE run.
 
     python experiments/bench.py --quick        # small config, ~1-3 minutes on a 2-core CPU
     python experiments/bench.py                # full run (<= ~15 minutes on a 2-core CPU)
@@ -33,10 +33,10 @@ The bench measures whatever :func:`mvdt_jax.identify` currently is (a ``PYTHONPA
 change signature, the stage profile is skipped with the error in the notes; the rest still runs.
 
 Layout: one module per section (:mod:`.peer`, :mod:`.paper`, :mod:`.resources`, :mod:`.limit`,
-:mod:`.scaling`, :mod:`.devices`), on :mod:`.config` (configuration, result rows, formatting) and
+:mod:`.scaling`, :mod:`.devices`, :mod:`.cascade`), on :mod:`.config` (configuration, result rows, formatting) and
 :mod:`.machine` (environment, :func:`measure`, :class:`Bench`); :mod:`.child` runs the child processes,
 :mod:`.figures` draws, :mod:`.cli` runs the sections and writes the outputs. ``experiments/bench.py``
-is the command (``python -m experiments.bench`` runs the same). Nothing here imports jax at import
+is the one command (the package has no ``__main__``). Nothing here imports jax at import
 time: ``--host-devices`` must set ``XLA_FLAGS`` before jax is imported.
 """
 
