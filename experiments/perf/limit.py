@@ -1,15 +1,29 @@
 """Section 4, know the limit: this machine's ceiling, FLOPs and bytes per map of every stage (analytic
-and XLA's), the time of every stage and the achieved fraction."""
+and XLA's), the time of every stage and the achieved fraction.
+
+The stages timed are the library's own per-map stages (:func:`stage_functions`: the public
+:func:`mvdt_jax.mvdt.hypotheses` and :func:`mvdt_jax.mvdt.finish`, called, not copied), so a change to
+MVDT-SI shows in the profile. They are coarser than the analytic counts (:func:`analytic_counts`: nearest
+neighbours, features, window search, verification, attitude): the first four are all inside
+``hypotheses``, whose time the profile reports as one and whose analytic split it tabulates.
+"""
 
 from __future__ import annotations
 
-import importlib
 import math
 import traceback
+
+import numpy as np
 
 from .config import _fmt, _pct, _table
 from .figures import _bar
 from .machine import Bench, measure
+
+# which analytic steps (analytic_counts) each timed stage (stage_functions) runs
+STAGE_STEPS = {
+    "hypotheses": ("nearest neighbours", "features", "window search", "verification"),
+    "camera fit": ("attitude",),
+}
 
 
 def ceiling(bench: Bench) -> dict:
@@ -27,14 +41,12 @@ def ceiling(bench: Bench) -> dict:
     x = jnp.ones((m_f,), jnp.float32)
     cp = jax.jit(lambda x: x + 1.0)
     r_cp = measure(lambda: cp(x), repeats=5, target_s=1.0, max_repeats=50)
-
     return {
         "matmul_n": n,
         "flops_per_s": 2.0 * n**3 / r_mm["median_s"],
         "matmul_cores": r_mm["cores"],
         "copy_bytes": 4 * m_f,
         "bytes_per_s": 2.0 * 4 * m_f / r_cp["median_s"],
-        "copy_cores": r_cp["cores"],
         "repeats_mm": len(r_mm["times"]),
         "repeats_cp": len(r_cp["times"]),
     }
@@ -43,12 +55,12 @@ def ceiling(bench: Bench) -> dict:
 def analytic_counts(
     n, r, v, w, m, t, k, c=12, cand=1, refine_rounds=0, n_iter=6, one_to_one=False, skip_w=0, verify_top=0
 ) -> dict:
-    """FLOPs and bytes per map of each stage, counted from the shapes.
+    """FLOPs and bytes per map of each step of MVDT-SI, counted from the shapes.
 
     n = n_max points, r = references, v = views, q = r*v queries, w = window, m = guide capacity,
     t = strip (0 -> m), k = guide stars, c = feature columns, cand = candidates per query (so q*cand
     hypotheses are verified), refine_rounds = relabel+refit rounds (improved mode), n_iter = camera-fit
-    iterations. Bytes = data each stage must read or write (inputs, outputs, database rows it gathers),
+    iterations. Bytes = data each step must read or write (inputs, outputs, database rows it gathers),
     not what an implementation materialises. The attitude counts are estimates (~170 FLOPs per point
     per Gauss-Newton iteration: rays, residuals, 7-parameter Jacobian, normal matrix)."""
     q = r * v
@@ -113,95 +125,31 @@ def _cost(fn, *args) -> dict:
         }
 
 
-def _first_cand(a):
-    """Best candidate of a matcher output: ``[Q]`` or ``[Q, n_cand]`` -> ``[Q]``."""
-    return a[..., 0] if a.ndim == 2 else a
+def stage_functions(cfg_m) -> dict:
+    """MVDT-SI's per-map stages for the configuration ``cfg_m`` (an :class:`~mvdt_jax.MVDTConfig`), each
+    ``f(db, *per_map_args)`` calling the library's public stage as :func:`mvdt_jax.mvdt.identify_one`
+    chains them:
 
+    - ``"hypotheses"`` (steps 1-6, :func:`mvdt_jax.mvdt.hypotheses`): ``(xy [N, 2], valid [N], draws [N])``
+      -> the winning hypothesis (a dict with its labels): the references, their nearest neighbours, the
+      view features, the window (and, improved, skip-table) search, the box verification of every
+      hypothesis (improved: the ``verify_top`` best) and the winner (improved: one-to-one labels);
+    - ``"camera fit"`` (step 7, :func:`mvdt_jax.mvdt.finish`): ``(xy, valid, camera [3], hypothesis)`` ->
+      the map's :class:`~mvdt_jax.Solution`: the camera fitted to the winner's labels and, improved, the
+      relabel rounds and the rejection tests.
 
-def stage_functions(db, cfg_m, n_refs: int):
-    """Per-map stage functions that mirror ``identify._hypotheses`` / ``_identify_one`` (built from the
-    kernels of identify.py / features.py / attitude.py), each ``f(db, *per_map_args)``:
+    The library exposes no finer stage that runs without its glue (the hypotheses' ordering, the
+    ``verify_top`` choice, the winner), so neighbours, features, window search and verification are timed
+    together rather than re-implemented here."""
+    from mvdt_jax import mvdt
 
-    nearest neighbours -> features (references + double triangles) -> window search -> verification
-    (box test of every hypothesis + the winner, one-to-one in improved mode) -> attitude (camera fit;
-    improved mode: + relabel against the catalog field and refit, ``refine_rounds`` times)."""
-    import jax
-    import jax.numpy as jnp
+    def hypotheses(db, xy, valid, draws):
+        return mvdt.hypotheses(xy, valid, draws, db, cfg_m)
 
-    fm = importlib.import_module("mvdt_jax.features")
-    idm = importlib.import_module("mvdt_jax.identify")
+    def camera_fit(db, xy, valid, camera, hyp):
+        return mvdt.finish(xy, valid, camera, hyp, db, cfg_m)
 
-    views = cfg_m.views
-    triangles = cfg_m.triangles
-
-    def nn(db, x, v):
-        return fm.nearest_neighbours(x, v, 4)
-
-    def feats(db, x, v, key, nbr, ok, d2):
-        ref, ref_ok = idm.select_references(x, v, key, n_refs, cfg_m.reference)
-        f, f_ok = idm.view_features(x, nbr, ok, d2, ref, ref_ok, jnp.sum(v), views, triangles)
-        return f.reshape(f.shape[0] * f.shape[1], -1), f_ok.reshape(-1), ref
-
-    skip = getattr(cfg_m, "skip", False) and triangles == 2
-    verify_top = getattr(cfg_m, "verify_top", 0)
-
-    def match(db, f, f_ok):
-        if cfg_m.matcher == "brute":
-            kbest, s, _ = idm.match_brute(f, f_ok, db, triangles, cfg_m.n_cand)
-        else:
-            kbest, s, _ = idm.match_window(f, f_ok, db, triangles, cfg_m.window, cfg_m.n_cand)
-        aux_xy = jnp.broadcast_to(jnp.array([1.0, 0.0], f.dtype), kbest.shape + (2,))
-        if skip:  # improved mode: candidates among the one-missing-neighbour views too
-            rows, s_skip, _ = idm.match_skip(f, f_ok, db, cfg_m.skip_window, cfg_m.n_cand)
-            aux_xy = jnp.concatenate([aux_xy, db.skip_aux_xy[rows]], axis=1)
-            kbest = jnp.concatenate([kbest, rows % db.n_stars], axis=1)
-            s = jnp.concatenate([s, jnp.where(f_ok[:, None], s_skip, jnp.inf)], axis=1)
-        return kbest, s, aux_xy
-
-    def verify(db, x, v, ref, nbr, f_ok, kbest, s, aux_xy):
-        c_ = kbest.shape[1]
-        r_ = ref.shape[0]
-        hyp_ref = jnp.repeat(ref, views * c_)
-        hyp_view = jnp.tile(jnp.repeat(jnp.arange(views), c_), r_)
-        hyp_ok = jnp.repeat(f_ok, c_) & jnp.isfinite(s.reshape(-1))
-        kb, ss, axy = kbest.reshape(-1), s.reshape(-1), aux_xy.reshape(-1, 2)
-        if 0 < verify_top < kb.shape[0]:  # verify only the hypotheses with the smallest s
-            _, top = jax.lax.top_k(-jnp.where(hyp_ok, ss, jnp.inf), verify_top)
-            hyp_ref, hyp_view, hyp_ok, kb, ss, axy = (
-                a[top] for a in (hyp_ref, hyp_view, hyp_ok, kb, ss, axy)
-            )
-        hyp_aux = nbr[hyp_ref, hyp_view]
-        if skip:
-            out = jax.vmap(lambda o, a, g, q: idm.verify(x, v, o, a, g, db, cfg_m.box, cfg_m.strip, q))(
-                hyp_ref, hyp_aux, kb, axy
-            )
-        else:
-            out = jax.vmap(lambda o, a, g: idm.verify(x, v, o, a, g, db, cfg_m.box, cfg_m.strip))(
-                hyp_ref, hyp_aux, kb
-            )
-        labels, r, offset = out[0], out[1], out[-1]
-        r = jnp.where(hyp_ok, r, -1)
-        q = jnp.argmin(jnp.where(hyp_ok & (r == jnp.max(r)), ss, jnp.inf))
-        lab = jnp.where(jnp.any(hyp_ok) & v, labels[q], -1)
-        if cfg_m.one_to_one:
-            lab = idm.one_to_one(lab, offset[q], v)
-        return lab
-
-    def attitude(db, x, v, lab, centre):
-        att = idm._fit(x, lab, centre, db, cfg_m)
-        if cfg_m.refine:
-            for _ in range(cfg_m.refine_rounds):
-                lab = idm.relabel(x, v, att, db, cfg_m)
-                att = idm._fit(x, lab, centre, db, cfg_m)
-        return lab, att.rms_arcsec, att.quaternion
-
-    return {
-        "nearest neighbours": nn,
-        "features": feats,
-        "window search": match,
-        "verification": verify,
-        "attitude": attitude,
-    }
+    return {"hypotheses": hypotheses, "camera fit": camera_fit}
 
 
 def section_limit(bench: Bench):
@@ -237,31 +185,67 @@ def section_limit(bench: Bench):
     for mode in cfg.profile_modes:
         try:
             md += _profile_mode(bench, ceil, fov, mode)
-        except Exception as e:  # noqa: BLE001 -- the kernels are being changed: report, do not stop
-            res.note(f"stage profile failed for {mode} mode (the stage kernels may have changed): {e!r}")
+        except Exception as e:  # noqa: BLE001 -- one mode's failure must not lose the other's profile
+            res.note(f"stage profile failed for {mode} mode: {e!r}")
             traceback.print_exc()
             md += f"Stage profile ({mode}) failed: `{e!r}` (see notes).\n\n"
     res.section(md)
 
 
+def _stage_inputs(bench: Bench, ident, xy, valid):
+    """The kernel's inputs of a host batch, as the public call prepares them
+    (:func:`mvdt_jax.batching.prepare_batch`: keys, the camera's known parts -- nothing told here -- and
+    the flux slot; then :func:`mvdt_jax.batching.reference_draws`), on the device: ``(xy, valid, draws,
+    cameras, cfg)`` for the ``B`` maps, ``cfg`` the configuration the kernel runs."""
+    import jax.numpy as jnp
+
+    from mvdt_jax import batching
+
+    b = xy.shape[0]
+    prep = batching.prepare_batch(xy, valid, ident.config, ident.resolved_run, key=bench.cfg.seed,
+                                  check=False)
+    xy_d, valid_d = jnp.asarray(prep.xy[:b]), jnp.asarray(prep.valid[:b])
+    keys, flux = jnp.asarray(prep.keys[:b]), jnp.asarray(prep.flux[:b])
+    draws = batching.reference_draws(xy_d, valid_d, keys, flux, prep.cfg)
+    return xy_d, valid_d, draws, jnp.asarray(prep.cameras[:b]), prep.cfg
+
+
+def _batched_stages(fns: dict, n: int, chunk: int, cfg_m) -> tuple[dict, int]:
+    """Each stage jitted over a batch in the groups the driver (:func:`mvdt_jax.batching.map_chunks`,
+    one size bucket) vectorises it in: the hypotheses in sub-chunks of
+    :func:`~mvdt_jax.batching.hypothesis_sub_chunk` maps (``chunk`` when a reference subset keeps the
+    intermediates small), the camera fit in chunks of ``chunk``. -> (jitted stages, the sub-chunk)."""
+    import jax
+
+    from mvdt_jax import batching
+
+    every_ref = cfg_m.lam is None or cfg_m.lam >= n
+    sub = min(batching.hypothesis_sub_chunk(n, chunk) if every_ref else chunk, chunk)
+    width = {"hypotheses": sub, "camera fit": chunk}
+
+    def batched(f, k):
+        return jax.jit(lambda db, *args: jax.lax.map(lambda a: f(db, *a), args, batch_size=k))
+
+    return {name: batched(f, width[name]) for name, f in fns.items()}, sub
+
+
 def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     import jax
-    import jax.numpy as jnp
 
     cfg, res, mj = bench.cfg, bench.res, bench.mj
     db = bench.db(fov)
     b = cfg.profile_batch
-    xy_pub, valid_pub, _ = bench.sensor_maps(fov, b)
-    xy_np = xy_pub  # physical frames: identify takes them as they are
-    valid_np = valid_pub
-    n = xy_np.shape[1]
-    idm = importlib.import_module("mvdt_jax.identify")
-    cfg_m = idm.make_config(None, mode)
-    run_m = idm.RunOptions().resolved(mode)
+    xy, valid, _ = bench.sensor_maps(fov, b)  # physical frames, host arrays
+    n = xy.shape[1]
+    # buckets=1: one kernel at the padded size N, the shapes the stage functions and counts describe
+    ident = mj.MVDT.of(None, mode, buckets=1)
+    run_m = ident.resolved_run
+    xy_d, valid_d, draws, cameras, cfg_m = _stage_inputs(bench, ident, xy, valid)
     n_refs = n
     v_ = cfg_m.views
     k = db.n_stars
     w_ = min(cfg_m.window, k)
+    skip = cfg_m.skip and cfg_m.triangles == 2
     counts = analytic_counts(
         n,
         n_refs,
@@ -273,56 +257,38 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
         cand=cfg_m.n_cand,
         refine_rounds=cfg_m.refine_rounds if cfg_m.refine else 0,
         one_to_one=cfg_m.one_to_one,
-        skip_w=cfg_m.skip_window if getattr(cfg_m, "skip", False) and cfg_m.triangles == 2 else 0,
-        verify_top=getattr(cfg_m, "verify_top", 0),
+        skip_w=cfg_m.skip_window if skip else 0,
+        verify_top=cfg_m.verify_top,
     )
+    chunk = min(run_m.chunk, b)
+    fns = stage_functions(cfg_m)
+    j, sub = _batched_stages(fns, n, chunk, cfg_m)
     shape_txt = (
         f"N = n_max = {n}, R = {n_refs} (λ=N), V = {v_}, Q = R·V = {n_refs * v_} queries, candidates "
         f"{cfg_m.n_cand}"
-        + (
-            f" + {cfg_m.n_cand} from the skip table (window {cfg_m.skip_window})"
-            if getattr(cfg_m, "skip", False)
-            else ""
-        )
-        + (f", the {cfg_m.verify_top} best verified" if getattr(cfg_m, "verify_top", 0) else "")
-        + f", W = {cfg_m.window}, M = {db.capacity}, T = {cfg_m.strip}, K = {k}, chunk = {run_m.chunk}"
+        + (f" + {cfg_m.n_cand} from the skip table (window {cfg_m.skip_window})" if skip else "")
+        + (f", the {cfg_m.verify_top} best verified" if cfg_m.verify_top else "")
+        + f", W = {cfg_m.window}, M = {db.capacity}, T = {cfg_m.strip}, K = {k}, chunk = {chunk}"
+        + (f" (hypotheses in sub-chunks of {sub})" if sub < chunk else "")
         + ", `buckets=1` (every map at the padded size; the default size buckets run the same kernels on "
         "smaller paddings)" + (f", relabel rounds {cfg_m.refine_rounds}" if cfg_m.refine else "")
     )
-    # whole identify on device arrays, check=False (kernel only) and the public call (host checks + transfer)
-    xy_d, valid_d = jnp.asarray(xy_np), jnp.asarray(valid_np)
-    # buckets=1: one kernel at the padded size N, the shapes the stage functions and counts describe
-    m_pub = bench.time_identify(
-        fov, xy_pub, valid_pub, None, mode=mode, label="sensor buckets=1", buckets=1
-    )
+    # the whole identification: the public call on host arrays (checks, transfer) and on the device
+    # arrays the stages get, check=False (the kernel only)
+    m_pub = bench.time_identify(fov, xy, valid, None, mode=mode, label="sensor buckets=1", buckets=1)
     m_dev = measure(
-        lambda: mj.identify(db, xy_d, valid_d, lam=None, mode=mode, key=cfg.seed, check=False, buckets=1),
+        bench.identify_fn(fov, xy_d, valid_d, None, mode, check=False, buckets=1),
         repeats=cfg.repeats,
         target_s=cfg.target_s,
         max_repeats=cfg.max_repeats,
     )
+    hyp = jax.block_until_ready(j["hypotheses"](db, xy_d, valid_d, draws))
+    sol = jax.block_until_ready(j["camera fit"](db, xy_d, valid_d, cameras, hyp))
+    # the stages chained must give the whole identification's labels (else they are not its stages)
+    agree = float(np.mean(np.all(np.asarray(sol.labels) == np.asarray(m_dev["out"].labels), axis=1)))
+    args = {"hypotheses": (xy_d, valid_d, draws), "camera fit": (xy_d, valid_d, cameras, hyp)}
     stage_t, stage_n, costs = {}, {}, {}
     common = dict(fov=fov, protocol="sensor", mode=mode, lam=None, batch=b, n_max=n)
-    fns = stage_functions(db, cfg_m, n_refs)
-    chunk = min(run_m.chunk, b)
-
-    def batched(f):
-        return jax.jit(lambda db, *args: jax.lax.map(lambda a: f(db, *a), args, batch_size=chunk))
-
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), b)
-    centres = jnp.zeros((b, 2), jnp.float32)
-    j = {name: batched(f) for name, f in fns.items()}
-    nbr, ok, d2 = jax.block_until_ready(j["nearest neighbours"](db, xy_d, valid_d))
-    f, f_ok, ref = jax.block_until_ready(j["features"](db, xy_d, valid_d, keys, nbr, ok, d2))
-    kbest, s, aux_xy = jax.block_until_ready(j["window search"](db, f, f_ok))
-    lab = jax.block_until_ready(j["verification"](db, xy_d, valid_d, ref, nbr, f_ok, kbest, s, aux_xy))
-    args = {
-        "nearest neighbours": (xy_d, valid_d),
-        "features": (xy_d, valid_d, keys, nbr, ok, d2),
-        "window search": (f, f_ok),
-        "verification": (xy_d, valid_d, ref, nbr, f_ok, kbest, s, aux_xy),
-        "attitude": (xy_d, valid_d, lab, centres),
-    }
     for name, a in args.items():
         mt = measure(
             lambda name=name, a=a: j[name](db, *a),
@@ -331,13 +297,21 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
             max_repeats=cfg.max_repeats,
         )
         stage_t[name], stage_n[name] = mt["median_s"] / b, len(mt["times"])
+        one_map = jax.tree_util.tree_map(lambda x: x[0], a)
         costs[name] = (
-            _cost(fns[name], db, *(x[0] for x in a))
-            if cfg.xla_cost
-            else {"flops": float("nan"), "bytes": float("nan")}
+            _cost(fns[name], db, *one_map) if cfg.xla_cost else {"flops": float("nan"), "bytes": float("nan")}
         )
         if "error" in costs[name]:
             res.note(f"XLA cost analysis unavailable for {name}: {costs[name]['error']}")
+    res.add("limit", "stages vs whole identify", "label_agreement", agree, "", **common,
+            note="maps whose chained stages' labels equal the whole identification's")
+    if agree < 1.0:
+        res.note(f"stage profile ({mode}): the chained stages' labels equal the whole identification's in "
+                 f"{100 * agree:.2f} % of the maps only")
+    stage_counts = {
+        name: {m: sum(counts[s][m] for s in steps) for m in ("flops", "bytes")}
+        for name, steps in STAGE_STEPS.items()
+    }
     pf, pb = ceil["flops_per_s"], ceil["bytes_per_s"]
     total = sum(stage_t.values())
     whole, pub = m_dev["median_s"] / b, m_pub["median_s"] / b
@@ -347,12 +321,16 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
         "fx": sum(c["flops"] for c in costs.values()),
         "bx": sum(c["bytes"] for c in costs.values()),
     }
+    for step, an in counts.items():  # the analytic steps: counts only (their times are the stages')
+        res.add("limit", step, "flops_per_map_analytic", an["flops"], "FLOP", **common, note=an["formula"])
+        res.add("limit", step, "bytes_per_map_analytic", an["bytes"], "B", **common)
     rows = []
     for name, t in stage_t.items():
-        an, xla = counts[name], costs[name]
+        an, xla = stage_counts[name], costs[name]
+        steps = " + ".join(STAGE_STEPS[name])
         res.add("limit", name, "time_per_map_s", t, "s", repeats=stage_n[name], **common)
-        res.add("limit", name, "flops_per_map_analytic", an["flops"], "FLOP", **common, note=an["formula"])
-        res.add("limit", name, "bytes_per_map_analytic", an["bytes"], "B", **common)
+        res.add("limit", name, "flops_per_map_analytic", an["flops"], "FLOP", **common, note=steps)
+        res.add("limit", name, "bytes_per_map_analytic", an["bytes"], "B", **common, note=steps)
         if math.isfinite(xla["flops"]):
             res.add("limit", name, "flops_per_map_xla", xla["flops"], "FLOP", **common)
         if math.isfinite(xla["bytes"]):
@@ -403,7 +381,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     for name, t in (
         ("sum of stages", total),
         ("whole identify (device arrays, check=False)", whole),
-        ("public call (host arrays: checks, y flip, transfer)", pub),
+        ("public call (host arrays: checks, transfer)", pub),
     ):
         rows.append(
             [
@@ -435,15 +413,22 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     res.add("limit", "whole identify (check=False)", "byte_fraction", tot["ba"] / whole / pb, "", **common)
     dom = max(stage_t, key=stage_t.get)
     res.add("limit", "dominant stage", "share", stage_t[dom] / total, "", **common, note=dom)
+    hyp_flops = stage_counts["hypotheses"]["flops"]
+    split = [
+        [s, counts[s]["flops"], 100 * counts[s]["flops"] / hyp_flops, counts[s]["bytes"]]
+        for s in STAGE_STEPS["hypotheses"]
+    ]
     md = (
-        f"**Stages, {mode} mode** (sensor protocol {fov:g}°, λ=N, batch {b}; {shape_txt}). Each stage is a "
-        "jitted `lax.map` (chunks as identify) of a per-map function built from the library's kernels, "
-        "run on the outputs of the previous stage. Analytic counts come from the shapes (formulas in "
-        "`perf.csv`); XLA "
-        "counts from `jit(f).lower(...).compile().cost_analysis()` of the per-map function (XLA's \"bytes "
-        'accessed" sums the operands of every op, cache-resident ones included, so it can exceed what DRAM '
-        "could deliver). Fractions: analytic FLOP/s over the matmul ceiling, bytes/s over the copy "
-        "ceiling.\n\n"
+        f"**Stages, {mode} mode** (sensor protocol {fov:g}°, λ=N, batch {b}; {shape_txt}). Each stage is "
+        "the library's public per-map stage (`mvdt_jax.mvdt.hypotheses`: steps 1-6, references to the "
+        "winning hypothesis; `mvdt_jax.mvdt.finish`: step 7, the camera fit"
+        + (", relabel rounds and rejection" if cfg_m.refine else "")
+        + "), jitted under `lax.map` in the groups the batch driver vectorises it in, on the outputs of "
+        f"the previous stage; chained, they give the whole identification's labels in {100 * agree:.2f} % "
+        "of the maps. Analytic counts come from the shapes (formulas in `perf.csv`); XLA counts from "
+        "`jit(f).lower(...).compile().cost_analysis()` of the per-map function (XLA's \"bytes accessed\" "
+        "sums the operands of every op, cache-resident ones included, so it can exceed what DRAM could "
+        "deliver). Fractions: analytic FLOP/s over the matmul ceiling, bytes/s over the copy ceiling.\n\n"
         + _table(
             [
                 "stage",
@@ -467,7 +452,9 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
         + ("; above 100 %, the stage reads data that sits in cache -- the database tables are 13-17 MB,"
            " a chunk's arrays far less -- faster than a DRAM copy: memory bandwidth is not its limit"
            if tot["ba"] / whole / pb > 1 else "")
-        + ").\n"
+        + ").\n\n"
+        + f"The hypotheses stage's analytic work by step ({mode}; one timed stage in the library):\n\n"
+        + _table(["step", "FLOPs (analytic)", "% of the stage's FLOPs", "bytes (analytic)"], split)
     )
     if cfg.figures:
         fname = f"perf_stages_{mode}.png"
