@@ -9,35 +9,37 @@ Sections (each writes rows of one tidy CSV, ``results/tables/perf.csv``, and a p
 
 1. **peer** -- identical sensor-protocol frames (1024 px, no false/missing stars, 0.5 px noise):
    MVDT-SI lambda=N maps/s against tetra3rs frames/s (one process per core, FOV given), repeats
-   interleaved so that both see the same machine load; also improved mode, ``identify(**override)``
-   rows (``buckets=1``) and single-frame latency.
+   interleaved so that both see the same machine load; also improved mode, rows with other run options
+   (``buckets=1``) and single-frame latency.
 2. **paper** -- paper protocol, 12/16 deg, lambda=10 and N: time per map against the paper's.
 3. **resources** -- compile time per shape (first call minus steady call), peak memory of a child
-   process running one identify at batch 4096, database build time and bytes.
+   process running one identification at batch 4096, database build time and bytes.
 4. **limit** -- this machine's ceiling (float32 matmul FLOP/s, array-copy bytes/s), FLOPs and bytes
    per map for every stage (analytic, from the shapes, and from XLA's cost analysis), the time of
-   every stage (small jitted stage functions built from the public kernels) and the achieved fraction.
+   every stage (the public per-map stages of :mod:`mvdt_jax.mvdt`, each jitted alone) and the achieved
+   fraction.
 5. **scaling** -- maps/s against batch size, n_max and lambda (+ figures).
 6. **devices** -- the batch sharded over all devices (on a CPU: forced host devices, in a child).
-7. **cascade** -- :func:`mvdt_jax.cascade.identify_cascade` against improved mode λ=N on the same
-   sensor frames (12/16 deg, clean and σ=φ=2): label agreement, success, wrong-ID, maps/s, the maps
-   each stage decides and a stage profile; also ``tables/cascade.md``
+7. **cascade** -- the improved-mode cascade (:class:`mvdt_jax.Cascade`) against improved mode λ=N on
+   the same sensor frames (12/16 deg, clean and σ=φ=2): label agreement, success, wrong-ID, maps/s, the
+   maps each stage decides and a stage profile; also ``tables/cascade.md``
    (``python experiments/bench.py --only cascade`` writes only that table).
 
 Timing rules: every time is a median of repeats after compilation, with ``jax.block_until_ready``
 before the clock is read; the machine may be shared and noisy, so comparisons are ratios measured in
 the same run, and the load average is recorded. Nothing here asserts a timing.
 
-The bench measures whatever :func:`mvdt_jax.identify` currently is (a ``PYTHONPATH`` copy of
-``mvdt_jax`` wins over the checkout, as in ``experiments/sweep.py``). If the public stage kernels
-change signature, the stage profile is skipped with the error in the notes; the rest still runs.
+Every MVDT-SI number goes through the public call, ``mj.solve(identifier, db, xy, valid, camera=...)``,
+so the bench measures whatever the imported ``mvdt_jax`` is (a ``PYTHONPATH`` copy wins over the
+checkout, as in ``experiments/sweep.py``); the stage profile calls the library's own per-map stages, so a
+change to them shows there too.
 
 Layout: one module per section (:mod:`.peer`, :mod:`.paper`, :mod:`.resources`, :mod:`.limit`,
-:mod:`.scaling`, :mod:`.devices`, :mod:`.cascade`), on :mod:`.config` (configuration, result rows, formatting) and
-:mod:`.machine` (environment, :func:`measure`, :class:`Bench`); :mod:`.child` runs the child processes,
-:mod:`.figures` draws, :mod:`.cli` runs the sections and writes the outputs. ``experiments/bench.py``
-is the one command (the package has no ``__main__``). Nothing here imports jax at import
-time: ``--host-devices`` must set ``XLA_FLAGS`` before jax is imported.
+:mod:`.scaling`, :mod:`.devices`, :mod:`.cascade`), on :mod:`.config` (configuration, result rows,
+formatting) and :mod:`.machine` (environment, :func:`measure`, :class:`Bench`); :mod:`.child` runs the
+child processes, :mod:`.figures` draws, :mod:`.cli` runs the sections and writes the outputs.
+``experiments/bench.py`` is the one command (the package has no ``__main__``). Nothing here imports
+jax at import time: ``--host-devices`` must set ``XLA_FLAGS`` before jax is imported.
 """
 
 from .cascade import section_cascade

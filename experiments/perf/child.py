@@ -51,7 +51,7 @@ def _child_main(kind: str, args: dict):
 
     import mvdt_jax as mj
 
-    db = mj.build_database(mj.load_catalog(args["catalog"]), args["fov"])
+    db = mj.MVDT.faithful().build_database(mj.load_catalog(args["catalog"]), args["fov"])
     if args.get("frames"):
         with np.load(args["frames"]) as z:
             xy, valid = z["xy"], z["valid"]
@@ -70,7 +70,7 @@ def _child_main(kind: str, args: dict):
     if kind == "memory":
         before = _vm_hwm()
         t = time.perf_counter()
-        jax.block_until_ready(mj.identify(db, xy, valid, lam=None))
+        jax.block_until_ready(mj.solve(mj.MVDT.faithful(), db, xy, valid))
         wall = time.perf_counter() - t
         peak = _vm_hwm()
         dev = None
@@ -91,9 +91,12 @@ def _child_main(kind: str, args: dict):
         out = {"n_devices": n_dev, "devices": [str(d) for d in jax.devices()]}
         labels = {}
         for d in sorted({1, n_dev}):
-            fn = lambda d=d: mj.identify(db, xy, valid, lam=None, devices=d)  # noqa: E731
+            ident = mj.MVDT.faithful(devices=d)
             m = measure(
-                fn, repeats=args["repeats"], target_s=args["target_s"], max_repeats=args["max_repeats"]
+                lambda ident=ident: mj.solve(ident, db, xy, valid),
+                repeats=args["repeats"],
+                target_s=args["target_s"],
+                max_repeats=args["max_repeats"],
             )
             out[f"maps_per_s_{d}"] = xy.shape[0] / m["median_s"]
             out[f"compile_s_{d}"] = m["compile_s"]

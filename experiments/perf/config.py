@@ -58,7 +58,7 @@ class BenchConfig:
     width_px: int = 1024
     noise_px: float = 0.5
     improved: bool = True
-    # identify(**override) rows: the unbucketed kernel beside the default, measured in the same run
+    # MVDT-SI with other options (mj.MVDT.of(..., **override)): the unbucketed kernel beside the default
     peer_overrides: tuple = ({"buckets": 1}, {"mode": "improved", "buckets": 1})
     latency: bool = True
     latency_frames: int = 1000  # frames whose single-frame tetra3rs time is measured
@@ -88,11 +88,11 @@ class BenchConfig:
     max_point_s: float = 75.0  # skip a scaling point projected to take longer (noted)
     # 6. devices
     devices: bool = True
-    # 7. cascade (improved mode, sensor frames, every fov): identify_cascade against improved lambda=N
+    # 7. cascade (improved mode, sensor frames, every fov): mj.Cascade against improved lambda=N
     cascade: bool = True
     cascade_batch: int = 2048
     cascade_noise: tuple = ((0, 0), (2, 2))  # (sigma, phi): false and missing stars per frame
-    # CascadeConfig overrides; stage1_reference="brightest" gets the brightness tetra3rs gets (issue 14)
+    # CascadeConfig overrides; stage1_reference="brightest" gets the brightness tetra3rs gets as its flux
     cascade_variants: tuple = ({}, {"stage1_lam": 6, "stage1_verify_top": 16},
                                {"stage1_reference": "brightest"})
     # ({} = the defaults: stage1_lam=4, stage1_verify_top=8)

@@ -50,7 +50,7 @@ def section_devices(bench: Bench):
         labels = {}
         for d in (1, n_local):
             m = measure(
-                lambda d=d: bench.mj.identify(bench.db(fov), xy, valid, lam=None, devices=d),
+                bench.identify_fn(fov, xy, valid, None, devices=d),
                 repeats=cfg.repeats,
                 target_s=cfg.target_s,
                 max_repeats=cfg.max_repeats,

@@ -1,5 +1,5 @@
 """The machine (environment record, load average), the timing rule (:func:`measure`) and :class:`Bench`,
-which holds the catalog, the databases, the frames and the timed public ``identify`` calls."""
+which holds the catalog, the databases, the frames and the timed public MVDT-SI calls (``mj.solve``)."""
 
 from __future__ import annotations
 
@@ -168,13 +168,12 @@ class Bench:
         self.compiled: dict = {}  # shape key -> compile seconds (first occurrence only)
         self.main_rate: dict = {}  # fov -> maps/s of sensor lambda=N faithful at the peer batch
         self.env = None
-        self.scaling_rows: list[dict] = []
 
     # -- database and maps
     def db(self, fov):
         fov = float(fov)
         if fov not in self._dbs:
-            self._dbs[fov] = self.mj.build_database(self.cat, fov)
+            self._dbs[fov] = self.mj.MVDT.faithful().build_database(self.cat, fov)
         return self._dbs[fov]
 
     def sensor_maps(self, fov, n, seed_offset=0, n_max=None, tight=True):
@@ -204,20 +203,22 @@ class Bench:
         m = self.mj.simulate(self.db(fov), self.cfg.seed + 2000, n, protocol="paper", sigma=0, phi=0)
         return np.asarray(m.xy), np.asarray(m.valid), np.asarray(m.truth)
 
-    # -- identify
-    def identify_fn(self, fov, xy, valid, lam, mode="faithful", parity="physical", **kw):
-        db = self.db(fov)
-        mj = self.mj
-        return lambda: mj.identify(db, xy, valid, lam=lam, mode=mode, key=self.cfg.seed, parity=parity, **kw)
+    # -- MVDT-SI through the public call
+    def identify_fn(self, fov, xy, valid, lam, mode="faithful", camera=None, **options):
+        """``fn()``: ``mj.solve`` of MVDT-SI in ``mode`` with ``lam`` references (``None`` = all) and
+        ``options`` (MVDTConfig / RunOptions fields, ``check``) on ``xy``, ``valid`` as given (host
+        arrays: the call's checks and transfer are timed too). ``camera``: what MVDT-SI is told (default:
+        nothing -- physical parity, no optical centre, no focal length, as the paper assumes)."""
+        ident = self.mj.MVDT.of(lam, mode, **options)
+        db, mj, key = self.db(fov), self.mj, self.cfg.seed
+        return lambda: mj.solve(ident, db, xy, valid, camera=camera, key=key)
 
-    def time_identify(
-        self, fov, xy, valid, lam, mode="faithful", parity="physical", label="", repeats=None, **kw
-    ) -> dict:
+    def time_identify(self, fov, xy, valid, lam, mode="faithful", label="", repeats=None, **options) -> dict:
         """Throughput of the public call on host arrays (what a user calls), compile recorded per shape."""
-        key = (float(fov), xy.shape[0], xy.shape[1], _lam_str(lam), mode, tuple(sorted(kw.items())))
+        key = (float(fov), xy.shape[0], xy.shape[1], _lam_str(lam), mode, tuple(sorted(options.items())))
         fresh = key not in self.compiled
         m = measure(
-            self.identify_fn(fov, xy, valid, lam, mode, parity, **kw),
+            self.identify_fn(fov, xy, valid, lam, mode, **options),
             repeats=self.cfg.repeats if repeats is None else repeats,
             target_s=self.cfg.target_s,
             max_repeats=self.cfg.max_repeats,

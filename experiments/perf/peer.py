@@ -372,7 +372,7 @@ def section_peer(bench: Bench):
             )
         else:
             rows.insert(1, {"name": "MVDT-SI improved λ=N: skipped (see notes)"})
-        # configuration overrides of the public call (no library change), e.g. a smaller chunk
+        # the same identifier with other options (MVDTConfig / RunOptions fields; no library change)
         for ov in cfg.peer_overrides:
             ov = dict(ov)
             ov_mode = ov.pop("mode", "faithful")
@@ -495,9 +495,10 @@ def section_peer(bench: Bench):
         "## 1. vs the fastest peer: tetra3rs on identical sensor-protocol frames\n\n"
         f'Frames: `mj.simulate(db, key, {cfg.peer_batch}, protocol="sensor", sigma=0, phi=0, '
         f"width_px={cfg.width_px}, noise_px={cfg.noise_px})`, catalog {cfg.catalog}; MVDT-SI gets "
-        "`identify(..., lam=None)` on host arrays (the public call, host checks and "
-        "transfer included); tetra3rs gets the same centroids (centred, FOV given, default solve "
-        "settings) on a database generated from the same guide catalog, one process per core. "
+        "`mj.solve(mj.MVDT.faithful(), db, xy, valid)` (λ=N) on host arrays (the public call, host checks "
+        "and transfer included; told nothing of the camera); tetra3rs gets the same centroids (centred, "
+        "FOV given, default solve settings) on a database generated from the same guide catalog, one "
+        "process per core. "
         "MVDT-SI and tetra3rs repeats are interleaved; the ratio is the median of paired ratios "
         "against the faster tetra3rs variant. Target: ratio ≥ 2.\n\n"
         + _table(

@@ -1,5 +1,5 @@
 """Section 3: database build time and bytes, compile time per shape (collected by every section so far),
-and the peak memory of a child process running one ``identify``."""
+and the peak memory of a child process running one MVDT-SI identification."""
 
 from __future__ import annotations
 
@@ -17,15 +17,16 @@ from .machine import Bench
 
 def section_resources(bench: Bench):
     cfg, res, mj = bench.cfg, bench.res, bench.mj
+    ident = mj.MVDT.faithful()
     rows = []
     for fov in cfg.fovs:
         times = []
         for _ in range(max(1, cfg.db_repeats)):
             t = time.perf_counter()
-            db = mj.build_database(bench.cat, fov)
+            db = ident.build_database(bench.cat, fov)
             bench.jax.block_until_ready(db)
             times.append(time.perf_counter() - t)
-        d = db.describe()
+        d = {**db.describe(), "bytes_matching": ident.database_bytes(db)}
         tb = statistics.median(times)
         res.add(
             "resources", "database", "build_s", tb, "s", fov=fov, repeats=len(times), note="target < 10 s"
@@ -46,8 +47,9 @@ def section_resources(bench: Bench):
         )
     md = (
         "## 3. Compile time, memory, database\n\n"
-        '**Database** (build: `mj.build_database`, median of repeats; bytes: `db.nbytes("matching")` and '
-        "`db.describe()`; targets: build < 10 s, matching ≤ 0.44 MB = 440,000 B):\n\n"
+        "**Database** (build: `mj.MVDT.faithful().build_database`, median of repeats; bytes: the "
+        'identifier\'s `database_bytes(db)` (= `db.nbytes("matching")`) and `db.describe()`; targets: build '
+        "< 10 s, matching ≤ 0.44 MB = 440,000 B):\n\n"
         + _table(
             ["FOV", "build s", "matching B", "matching / paper", "verification B", "all B", "capacity M"],
             rows,
@@ -134,8 +136,8 @@ def section_resources(bench: Bench):
             md += (
                 "\n**Peak memory** of a child process that builds the database, loads sensor frames "
                 "(padded to "
-                "the database capacity, the simulator's default: the worst case) and runs one `identify` "
-                "(faithful, λ=N) on them (`VmHWM` of the child; target < 4 GB):\n\n"
+                "the database capacity, the simulator's default: the worst case) and runs one "
+                "`mj.solve(mj.MVDT.faithful(), ...)` (λ=N) on them (`VmHWM` of the child; target < 4 GB):\n\n"
                 + _table(
                     [
                         "FOV",

@@ -89,8 +89,6 @@ def section_scaling(bench: Bench):
             lam,
             est_rate=rate0,
         )
-    for r in pts:
-        bench.scaling_rows.append(r)
     md = (
         f"## 5. Scaling (sensor protocol {fov:g}°, faithful; λ=N and n_max = the tight padding "
         f"({int(8 * math.ceil(nv / 8))}: the largest frame rounded up to 8; capacity {db.capacity}) "
