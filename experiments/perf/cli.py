@@ -88,7 +88,7 @@ def run(cfg: BenchConfig, command: str = "") -> Results:
     if getattr(bench, "cascade_md", None):
         write_cascade_table(cfg, bench.cascade_md, env, command)
     if [s for s in SECTIONS if getattr(cfg, s)] != ["cascade"]:  # --only cascade keeps perf.md as it is
-        write_outputs(cfg, res, env, command, jax)
+        write_outputs(cfg, res, env, command)
     return res
 
 
@@ -261,7 +261,9 @@ def summary(res: Results) -> str:
     return "## Summary: the targets\n\n" + _table(["target", "goal", "measured", "met"], rows)
 
 
-def write_outputs(cfg, res: Results, env: dict, command: str, jax):
+def write_outputs(cfg, res: Results, env: dict, command: str):
+    """``perf.csv``, ``perf_env.csv`` and ``perf.md`` under ``--out`` (default: the repository's
+    ``results/``): the rows, the environment, and the head, summary, sections and notes."""
     base = Path(cfg.out) if cfg.out else ROOT / "results"
     tables = base / "tables"
     tables.mkdir(parents=True, exist_ok=True)

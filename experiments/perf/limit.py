@@ -196,7 +196,8 @@ def _stage_inputs(bench: Bench, ident, xy, valid):
     """The kernel's inputs of a host batch, as the public call prepares them
     (:func:`mvdt_jax.batching.prepare_batch`: keys, the camera's known parts -- nothing told here -- and
     the flux slot; then :func:`mvdt_jax.batching.reference_draws`), on the device: ``(xy, valid, draws,
-    cameras, cfg)`` for the ``B`` maps, ``cfg`` the configuration the kernel runs."""
+    cameras)`` for the ``B`` maps, the configuration the kernel runs and the maps per device (the call
+    splits the batch over every local device)."""
     import jax.numpy as jnp
 
     from mvdt_jax import batching
@@ -207,7 +208,7 @@ def _stage_inputs(bench: Bench, ident, xy, valid):
     xy_d, valid_d = jnp.asarray(prep.xy[:b]), jnp.asarray(prep.valid[:b])
     keys, flux = jnp.asarray(prep.keys[:b]), jnp.asarray(prep.flux[:b])
     draws = batching.reference_draws(xy_d, valid_d, keys, flux, prep.cfg)
-    return xy_d, valid_d, draws, jnp.asarray(prep.cameras[:b]), prep.cfg
+    return (xy_d, valid_d, draws, jnp.asarray(prep.cameras[:b])), prep.cfg, -(-b // prep.n_devices)
 
 
 def _batched_stages(fns: dict, n: int, chunk: int, cfg_m) -> tuple[dict, int]:
@@ -240,7 +241,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
     # buckets=1: one kernel at the padded size N, the shapes the stage functions and counts describe
     ident = mj.MVDT.of(None, mode, buckets=1)
     run_m = ident.resolved_run
-    xy_d, valid_d, draws, cameras, cfg_m = _stage_inputs(bench, ident, xy, valid)
+    (xy_d, valid_d, draws, cameras), cfg_m, per_device = _stage_inputs(bench, ident, xy, valid)
     n_refs = n
     v_ = cfg_m.views
     k = db.n_stars
@@ -260,7 +261,7 @@ def _profile_mode(bench: Bench, ceil: dict, fov: float, mode: str) -> str:
         skip_w=cfg_m.skip_window if skip else 0,
         verify_top=cfg_m.verify_top,
     )
-    chunk = min(run_m.chunk, b)
+    chunk = min(run_m.chunk, per_device)  # the chunk width of the whole call's kernel on each device
     fns = stage_functions(cfg_m)
     j, sub = _batched_stages(fns, n, chunk, cfg_m)
     shape_txt = (
