@@ -77,8 +77,8 @@ class Tetra3:
             write_gdr3(cat, tmp)
             os.replace(tmp, gdr3)
         self.path = cache / f"tetra3rs-{tetra3rs.__version__}-{stem}-fov{self.fov:g}.bin"
-        self.build_s, self.cached = None, self.path.exists()
-        if not self.cached:
+        self.build_s = None
+        if not self.path.exists():
             t = time.perf_counter()
             db = tetra3rs.SolverDatabase.generate_from_gaia(
                 str(gdr3), max_fov_deg=self.fov, epoch_proper_motion_year=None
