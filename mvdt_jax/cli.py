@@ -366,7 +366,8 @@ def _identify(args) -> int:
             fov_range = args.fov if isinstance(args.fov, tuple) else None
             solver = Solver(cam, mode=args.mode, lam=lam, catalog=catalog, mag_limit=args.mag_limit,
                             seed=args.seed, database_cache=None if args.no_cache else "auto",
-                            fov_range_deg=fov_range if cam.fov_deg is None else None)
+                            fov_range_deg=fov_range if cam.fov_deg is None else None,
+                            use_brightness=not args.no_brightness)
             sols = solver.solve_many([it.frame for it, _ in members])
         except FrameError as exc:
             raise CliError(str(exc)) from None
@@ -536,6 +537,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--mode", default="improved", choices=["improved", "faithful"],
                    help="identification mode (default improved)")
     i.add_argument("--seed", type=int, default=0, help="seed of the random reference choice when N > λ")
+    i.add_argument("--no-brightness", action="store_true",
+                   help="judge a solution by its geometry alone, not also by whether the points' measured "
+                        "brightness orders as their stars' magnitudes")
     i.add_argument("--threshold-sigma", type=float, default=5.0, help="images: detection threshold in "
                    "background sigma (default 5)")
     i.add_argument("--min-area-px", type=int, default=5, help="images: minimum source area (default 5 px)")

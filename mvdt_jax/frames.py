@@ -57,6 +57,7 @@ FRAME_SKIP_RANKS = 7
 MAX_FALSE_ALARM = 1e-4
 CHANCE_RADIUS_RMS = 3.0  # a chance coincidence: a point within this many residual RMS of a star ...
 CHANCE_RADIUS_MIN_PX = 1.0  # ... and at least this many pixels
+BRIGHTNESS_MIN_STARS = 5  # labelled points with a flux needed to test their brightness order
 # a frame left unidentified at the chosen depth is tried again these steps (V mag) deeper / shallower:
 # the density rule sees a frame's count, not how many of its detections are stars the catalog holds
 RETRY_STEPS_MAG = (0.5, -0.5, 1.0)
@@ -213,6 +214,9 @@ class Solver:
         seed: the identifier's random choices (MVDT-SI faithful mode: references when ``N > lam``).
         retry_budget_s: with an automatic depth, how long frames left unidentified may be tried again at
             other depths (seconds since the call began; a new depth builds, or loads, its database).
+        use_brightness: where the frames carry a measured flux, also judge a solution by how well the
+            points' brightness orders as their stars' magnitudes (:func:`brightness_probability`): the
+            chance test accepts it when either test, or both together, rule out chance.
         capacity: static point capacity (default: the next power of two >= the largest frame, at
             least 16); a frame with more points keeps its ``capacity`` brightest where fluxes are given,
             and raises otherwise.
@@ -223,7 +227,7 @@ class Solver:
     def __init__(self, camera: Camera, *, identifier: Identifier | None = None, mode: str = "improved",
                  lam: int | None = None, catalog: str = "hipparcos", mag_limit=None, seed: int = 0,
                  capacity: int | None = None, database_cache="auto", retry_budget_s: float = RETRY_BUDGET_S,
-                 fov_range_deg=None, _fov_known: bool = True):
+                 fov_range_deg=None, use_brightness: bool = True, _fov_known: bool = True):
         if not isinstance(camera, Camera):
             raise FrameError(f"camera must be a mvdt_jax.Camera, got {type(camera).__name__}")
         if not camera.has_frame:
@@ -235,6 +239,7 @@ class Solver:
         elif fov_range_deg is not None:
             raise FrameError("give the camera's FOV or a range to search, not both")
         self._fov_known = bool(_fov_known)
+        self.use_brightness = bool(use_brightness)
         self._bands: dict = {}
         if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int)
                                      or capacity < MIN_POINTS):
@@ -348,7 +353,8 @@ class Solver:
             self._bands[fov] = Solver(cam, identifier=self._identifier_given, mode=self.mode, lam=self.lam,
                                       catalog=self.catalog, mag_limit=self.mag_limit, seed=self.seed,
                                       capacity=self.capacity, database_cache=self.database_cache,
-                                      retry_budget_s=self.retry_budget_s, _fov_known=False)
+                                      retry_budget_s=self.retry_budget_s, use_brightness=self.use_brightness,
+                                      _fov_known=False)
         return self._bands[fov]
 
     def _solve_at(self, frames: list, depth, depth_rule: str) -> list[FrameSolution]:
@@ -376,7 +382,7 @@ class Solver:
         rejects = not (self.identifier.family == "mvdt" and mode == "faithful")
         context = dict(camera=self.camera, cat=cat, catalog=self.catalog, depth=depth, depth_rule=depth_rule,
                        mode=mode, lam=lam, rejects_chance=rejects, time_s=elapsed / b,
-                       fov_known=self._fov_known)
+                       fov_known=self._fov_known, use_brightness=self.use_brightness)
         out = []
         for i, f in enumerate(frames):
             n = len(f.xy_px)
@@ -507,6 +513,33 @@ def coincidence_probability(n_points: int, n_matched: int, n_catalog: int, radiu
     return min(1.0, float(n_points) ** 2 * tail)
 
 
+def brightness_probability(flux, mags) -> float | None:
+    """The chance that the measured brightness of the labelled points ranks with their catalog stars'
+    magnitudes at least this well when the labels are unrelated to the stars (one-sided Spearman test;
+    ``flux [L]``, larger = brighter; ``mags [L]`` V): near 0 for a true solution, whose brighter points
+    are the brighter stars; ``None`` with fewer than :data:`BRIGHTNESS_MIN_STARS` usable pairs. A
+    wrong solution's labels are stars the points are not, so their order is unrelated to the flux."""
+    from scipy.stats import spearmanr
+
+    flux, mags = np.asarray(flux, np.float64), np.asarray(mags, np.float64)
+    ok = np.isfinite(flux) & (flux > 0) & np.isfinite(mags)
+    if ok.sum() < BRIGHTNESS_MIN_STARS or np.ptp(flux[ok]) == 0 or np.ptp(mags[ok]) == 0:
+        return None
+    return float(spearmanr(-np.log(flux[ok]), mags[ok], alternative="greater").pvalue)
+
+
+def fisher_combination(*p_values) -> float:
+    """Fisher's combination of independent tests' p-values (``-2 sum ln p`` against chi^2 with ``2 k``
+    degrees of freedom): the false-alarm probability of a solution judged by the geometric chance test
+    and the brightness test together. It exceeds the geometric one alone when the brightness says
+    nothing (``p`` near 1), so a frame keeps the smaller of the two: a solution is accepted when either
+    is below :data:`MAX_FALSE_ALARM`, a false-alarm rate of at most twice that (a union bound)."""
+    from scipy.stats import chi2
+
+    p = np.clip(np.asarray(p_values, np.float64), 1e-300, 1.0)
+    return float(chi2.sf(-2.0 * np.sum(np.log(p)), 2 * len(p)))
+
+
 def _unidentified_message(n: int, n_labelled: int, reason: int, rejects_chance: bool) -> str:
     if n == 0:
         return "not identified: no stars found"
@@ -522,8 +555,8 @@ def _unidentified_message(n: int, n_labelled: int, reason: int, rejects_chance: 
 
 
 def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera: Camera, cat, catalog, depth,
-                    depth_rule, mode, lam, rejects_chance: bool, time_s, fov_known: bool = True
-                    ) -> FrameSolution:
+                    depth_rule, mode, lam, rejects_chance: bool, time_s, fov_known: bool = True,
+                    use_brightness: bool = True) -> FrameSolution:
     """Summary and outputs of one frame after the batched identification."""
     n = len(f.xy_px)
     labels = np.asarray(labels, np.int64)
@@ -538,12 +571,19 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
     resid = np.full(n, np.nan)
     ok = False
     chance = None
+    p_brightness = None
     if n_labelled >= MIN_ATTITUDE_MATCHES and bool(att.ok):
         rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
         n_cat = catalog_stars_in_frame(att, cat, camera, mirrored)
         radius_px = max(CHANCE_RADIUS_MIN_PX, CHANCE_RADIUS_RMS * rms_px)
         chance = coincidence_probability(n, n_labelled, n_cat, radius_px,
                                          float(camera.width_px) * float(camera.height))
+        if f.flux is not None:
+            lab = labels >= 0
+            mags = np.asarray(cat.magnitudes)[cat.index_of(labels[lab])]
+            p_brightness = brightness_probability(np.asarray(f.flux)[lab], mags)
+            if use_brightness and p_brightness is not None:  # the brightness order may rescue a solution
+                chance = min(chance, fisher_combination(chance, p_brightness))
     # an identifier that rejects doubtful solutions rejects one that could be chance; faithful MVDT-SI
     # (the paper, which rejects nothing) keeps it and flags it implausible
     if not fov_known and chance is not None and rms_px > MAX_RMS_PX and rejects_chance:
@@ -617,6 +657,8 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
         "mirrored": bool(mirrored) if ok else None,
         "plausible": plausible,
         "false_alarm_probability": chance,
+        "brightness_probability": p_brightness,
+        "brightness_used": bool(use_brightness and p_brightness is not None),
         "message": message,
         "notes": notes,
         "time_s": round(time_s, 4),
