@@ -62,7 +62,7 @@ BRIGHTNESS_MIN_STARS = 5  # labelled points with a flux needed to test their bri
 # the density rule sees a frame's count, not how many of its detections are stars the catalog holds
 RETRY_STEPS_MAG = (0.5, -0.5, 1.0)
 MIN_RETRY_MAG = 5.0
-RETRY_BUDGET_S = 20.0
+RETRY_BUDGET_S = 60.0
 DEFAULT_FOV_RANGE_DEG = (4.0, 32.0)  # searched when a frame's FOV is not given
 FOV_STEP = math.sqrt(2.0)  # ratio of the FOVs the search tries
 
@@ -213,7 +213,8 @@ class Solver:
             of points (a database per depth, kept).
         seed: the identifier's random choices (MVDT-SI faithful mode: references when ``N > lam``).
         retry_budget_s: with an automatic depth, how long frames left unidentified may be tried again at
-            other depths (seconds since the call began; a new depth builds, or loads, its database).
+            other depths (seconds after the first attempt; a new depth builds, or loads, its database and
+            compiles the identifier for its shapes, unless XLA's persistent cache has them).
         use_brightness: where the frames carry a measured flux, also judge a solution by how well the
             points' brightness orders as their stars' magnitudes (:func:`brightness_probability`): the
             chance test accepts it when either test, or both together, rule out chance.
@@ -296,10 +297,10 @@ class Solver:
             return []
         if self.fov_range_deg is not None:
             return self._search_fov(frames)
-        t0 = time.perf_counter()
         depth, rule = self.depth([len(f.xy_px) for f in frames])
         out = self._solve_at(frames, depth, rule)
         tried = [[_attempt(s)] for s in out]
+        t0 = time.perf_counter()  # the budget of the retries (the first attempt may compile)
         for step in (RETRY_STEPS_MAG if rule not in ("given", "fixed") else ()):
             todo = [i for i, s in enumerate(out)
                     if not s.summary["identified"] and len(frames[i].xy_px) >= MIN_POINTS]
