@@ -1,403 +1,520 @@
-"""Real camera frames: images in, identities, attitude and WCS out, checked against other solvers.
+"""Real camera frames, side by side: our path and the best open solvers on every development frame,
+scored against astrometry.net's solutions, in one run and one table.
 
-    python experiments/real_frames.py                         # -> results/real_frames/
-    python experiments/real_frames.py peer=none out_dir=/tmp/rf false_positive.random_sets=20
+    python experiments/real_frames.py                                  # -> results/real_frames/
+    python experiments/real_frames.py out_dir=/tmp/rf repeats=1 solvers=[mvdt-jax,tetra3rs]
 
-The development frames (``../shared/data/real_frames``, ORIGIN.md there): 4 ESA tetra3 TIFFs (1024 x 768,
-about 11.4 deg) and 3 openstartracker PNGs (1392 x 1040, about 6.1 deg) with astrometry.net's solutions.
-Each image goes through the library's own path -- :func:`mvdt_jax.image.extract_centroids` (sep), then
-:func:`mvdt_jax.solve.solve_frames` (improved MVDT-SI, physical parity, the catalog depth chosen from the
-number of detections) -- and is checked against what we did not write:
+Every image under ``data_dir`` (default ``../shared/data/real_frames``; ORIGIN.md there) is a frame;
+folders, sizes and fields of view are found by scanning (:mod:`experiments.real_frames_data`). Per
+frame, each solver of ``solvers`` runs:
 
-- **astrometry.net** (openstartracker): its ``.corr`` matches (field position -> index star RA/Dec): a
-  centroid within ``match_px`` of a matched field star whose label lies more than ``same_star_arcsec``
-  from that index star contradicts it; the sky direction of the frame centre and of a point 50 px to its
-  right under its WCS (SIP included, through astropy) against ours give the boresight and roll
-  differences;
-- **cedar-solve** (both cameras, ``peer=cedar``): solves the same centroids (with our catalog at the same
-  depth) through :mod:`mvdt_jax.peers.cedar_adapter`; labels compared point by point, boresight by angle;
-- **false positives**: random point sets with the frames' numbers of points, and every frame mirrored
-  (a physical camera cannot take it): each one that comes back identified is a false positive;
-- **robustness**: each camera solved again with its FOV off by ``fov_errors``, and from its centroids
-  written to CSV and read back.
+- ``mvdt-jax``: :func:`mvdt_jax.image.extract_centroids` (sep, the CLI's defaults), then our solver
+  (:func:`solve_ours`, the one place that calls the library's frame API);
+- ``tetra3rs``: its own extraction and solver; ``tetra3rs-ours``: its solver on our centroids;
+- ``cedar-tetra3rs`` / ``cedar-ours``: cedar-solve on tetra3rs's / our centroids;
+- ``astrometry.net``: ``solve-field`` with a +-20 % scale hint (:mod:`experiments.real_frames_peers`).
 
-Times (this machine, medians of ``repeats``): extraction per image; identification per frame in the
-batch (one call for the camera's frames) and through a :class:`mvdt_jax.Solver` (one frame per call),
-after compilation.
+All get the camera's FOV (from the frames' ``.wcs``, else ``folders.<name>.fov_deg``). Each answer is
+scored by :mod:`experiments.real_frames_scoring` (wrong solutions, wrong labels, boresight error
+against the truth WCS, SIP included; agreement between solvers where there is no truth). Times are
+this machine's, medians of ``repeats`` after compilation, measured in this run. Cheap checks of ours
+kept from the earlier experiment: random point sets and mirrored frames (each one identified is a false
+positive) and the FOV off by a few percent (same labels) or by a wrong factor (not identified).
+Writes ``summary.md``, ``summary.json`` and an overlay per frame (ours) to ``out_dir``.
 """
 
 from __future__ import annotations
 
-import glob
 import json
 import logging
-import math
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
+if __package__ in (None, ""):  # run as a script: this checkout's root first, for `experiments` and `mvdt_jax`
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
 import numpy as np
 
-import mvdt_jax as mj
+from experiments.real_frames_data import FrameDataError, discover_frames, group_cameras
+from experiments.real_frames_peers import Cedar, PeerError, Tetra3rs, availability, solve_field
+from experiments.real_frames_report import SOLVERS, write_report
+from experiments.real_frames_scoring import absent, agreement, nominal_scale_arcsec, score, solver_record
 from experiments.records import _jsonable, environment
-from mvdt_jax import compile_cache
-from mvdt_jax.geometry import radec_to_unit, tangent_basis
-from mvdt_jax.image import extract_centroids, read_image, write_centroids_csv
-from mvdt_jax.io import read_centroid_table
-from mvdt_jax.metrics import wilson_interval
-from mvdt_jax.solve import Camera, Frame, Solver, solve_frames
 
 ROOT = Path(__file__).resolve().parents[1]
-
 log = logging.getLogger("real_frames")
-PEERS = ("cedar", "none")
-ROLL_PROBE_PX = 50.0  # the roll is read from the sky direction of a point this far right of the centre
+NEEDS = {
+    "mvdt-jax": (),
+    "tetra3rs": ("tetra3rs",),
+    "tetra3rs-ours": ("tetra3rs",),
+    "cedar-tetra3rs": ("tetra3rs", "cedar-solve"),
+    "cedar-ours": ("cedar-solve",),
+    "astrometry.net": ("astrometry.net",),
+}
 
 
 class RealFramesError(ValueError):
     """A configuration error, reported as one line."""
 
 
-# ------------------------------------------------------------------------------------------- geometry
+# ------------------------------------------------------------------------------ our library, in one place
+# The library's frame API (mvdt_jax.solve) is being redesigned: solve_ours is the only function here
+# that calls it, so re-pointing the experiment is a change to these few lines. Extraction (image.py) and
+# the overlay (plot.py) are separate modules and stay as they are.
 
 
-def _angle_arcsec(u, v) -> float:
-    u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
-    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(u, v)), np.dot(u, v))) * 3600.0)
+def extract_ours(image, cfg: dict):
+    """Our centroids of one image: ``(xy_px [K, 2] 0-based, flux [K])``, brightest first."""
+    from mvdt_jax.image import extract_centroids
+
+    ex = cfg["ours"]["extraction"]
+    c = extract_centroids(
+        image,
+        threshold_sigma=float(ex["threshold_sigma"]),
+        min_area_px=int(ex["min_area_px"]),
+        max_sources=int(ex["max_sources"]),
+    )
+    return np.asarray(c.xy_px, np.float64).reshape(-1, 2), np.asarray(c.flux, np.float64)
 
 
-def _centre_and_roll(wcs, centre_px) -> tuple:
-    """Sky direction ``[3]`` of the pixel ``centre_px`` under ``wcs`` (astropy, distortion included) and
-    the position angle (deg, from east towards north) of the +x image direction there."""
-    cx, cy = centre_px
-    ra, dec = wcs.all_pix2world([cx, cx + ROLL_PROBE_PX], [cy, cy], 0)
-    p = radec_to_unit(np.asarray(ra), np.asarray(dec))
-    e, n = tangent_basis(p[0])
-    d = p[1] - p[0]
-    return p[0], math.degrees(math.atan2(float(d @ n), float(d @ e)))
+def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0) -> tuple[list[dict], dict]:
+    """Our solver on frames of one camera, one frame per call (as the CLI or an app would call it).
 
+    ``frames``: ``(xy_px [K, 2] 0-based, flux [K] or None, name)``; ``camera``: ``fov_deg``, ``width_px``,
+    ``height_px``; ``cfg["ours"]``: catalog, mag_limit (``auto``: the depth the CLI would choose for the
+    frames' median number of points), mode, parity. ``repeats > 0``: every frame solved that many times
+    more after the first pass (which compiles) and ``solve_ms`` is their median.
+    Returns one record per frame (:func:`experiments.real_frames_scoring.solver_record`, with the
+    library's own solution under ``_solution`` for the overlay) and ``{"mag_limit", "first_call_s",
+    "n_catalog_stars"}``."""
+    from experiments.real_frames_scoring import wcs_boresight
+    from mvdt_jax.solve import Camera, Frame, Solver
 
-def _wrap_deg(a: float) -> float:
-    return (a + 180.0) % 360.0 - 180.0
-
-
-# ------------------------------------------------------------------------------------------- the checks
-
-
-def astrometry_net_check(sol, frame: Frame, cam: Camera, wcs_path, corr_path, cfg) -> dict:
-    """Our labels and attitude against astrometry.net's solution of the same image."""
-    from astropy.wcs import WCS
-
-    from mvdt_jax.wcs import read_astrometry_net
-
-    an = read_astrometry_net(wcs_path, corr_path)
-    out = {"n_matched_by_astrometry_net": int(len(an.field_xy_px))}
-    xy = np.asarray(frame.xy_px)
-    d = np.hypot(*(xy[:, None, :] - an.field_xy_px[None, :, :]).transpose(2, 0, 1))  # [N, M]
-    nearest = np.argmin(d, axis=0) if len(xy) else np.zeros(0, int)
-    close = d[nearest, np.arange(len(an.field_xy_px))] <= float(cfg["match_px"]) if len(xy) else []
-    agree = contradict = ours_missing = 0
-    cat = sol.cat
-    for m in np.flatnonzero(close):
-        i = nearest[m]
-        if sol.labels[i] < 0:
-            ours_missing += 1
-            continue
-        k = int(cat.index_of(np.array([sol.labels[i]]))[0])
-        ref = radec_to_unit(*an.index_radec_deg[m])
-        if _angle_arcsec(cat.unit_vectors[k], ref) <= float(cfg["same_star_arcsec"]):
-            agree += 1
-        else:
-            contradict += 1
-    out.update(detected_by_both=int(np.sum(close)), same_star=agree, contradictions=contradict,
-               astrometry_net_only=ours_missing,
-               ours_only=int(np.sum(sol.labels >= 0)) - agree - contradict)
-    if sol.wcs is not None:
-        ref_b, ref_pa = _centre_and_roll(WCS(an.header), cam.optical_centre_px)
-        our_b, our_pa = _centre_and_roll(WCS(sol.wcs), cam.optical_centre_px)
-        out["boresight_diff_arcsec"] = _angle_arcsec(ref_b, our_b)
-        out["roll_diff_arcsec"] = abs(_wrap_deg(our_pa - ref_pa)) * 3600.0
-        out["plate_scale_ratio"] = float(sol.summary["attitude"]["plate_scale_arcsec_per_px"]
-                                         / an.camera.plate_scale_arcsec_per_px)
-    return out
-
-
-def cedar_check(cat, fov_deg, frames, cam: Camera, sols) -> list[dict]:
-    """cedar-solve on the same centroids (brightest first, as it expects), with our catalog: labels
-    and boresight against ours, per frame."""
-    from mvdt_jax.peers import cedar_adapter
-
-    cdb = cedar_adapter.build_cedar_database(cat, fov_deg)
-    n = max(len(f.xy_px) for f in frames)
-    xy = np.zeros((len(frames), n, 2))
-    valid = np.zeros((len(frames), n), bool)
-    for i, f in enumerate(frames):
-        # cedar-solve puts the centre of the top-left pixel at (0.5, 0.5); ours is at (0, 0)
-        xy[i, :len(f.xy_px)] = np.asarray(f.xy_px) + 0.5
-        valid[i, :len(f.xy_px)] = True
+    o = cfg["ours"]
+    cam = Camera(
+        float(camera["fov_deg"]), int(camera["width_px"]), int(camera["height_px"]), parity=o["parity"]
+    )
+    fr = [
+        Frame(
+            np.array([str(i + 1) for i in range(len(xy))]),
+            np.asarray(xy, np.float64).reshape(-1, 2),
+            None if flux is None else np.asarray(flux, np.float64),
+            str(name),
+        )
+        for xy, flux, name in frames
+    ]
+    counts = [len(f.xy_px) for f in fr] or [1]
+    cap = max(16, 1 << (max(max(counts), 1) - 1).bit_length())
+    solver = Solver(
+        cam,
+        catalog=o["catalog"],
+        mag_limit=None if o["mag_limit"] == "auto" else o["mag_limit"],
+        mode=o["mode"],
+        capacity=cap,
+        expected_points=max(1, int(statistics.median(counts))),
+    )
     t0 = time.perf_counter()
-    r = cedar_adapter.solve(cdb, xy, valid, width_px=cam.width_px, height_px=cam.height_px)
-    wall = time.perf_counter() - t0
+    sols = [solver.solve_many([f])[0] for f in fr[:1]]  # the first call compiles
+    first_s = time.perf_counter() - t0
+    sols += [solver.solve_many([f])[0] for f in fr[1:]]
+    times = [[] for _ in fr]
+    for _ in range(max(0, int(repeats))):
+        for i, f in enumerate(fr):
+            t1 = time.perf_counter()
+            solver.solve_many([f])
+            times[i].append(time.perf_counter() - t1)
     out = []
-    for i, (f, sol) in enumerate(zip(frames, sols, strict=True)):
-        theirs = np.asarray(r.labels[i, :len(f.xy_px)])
-        ours = sol.labels
-        both = (theirs >= 0) & (ours >= 0)
-        rec = {"solved": bool(r.identified[i]), "status": str(r.status[i]),
-               "n_labelled": int(np.sum(theirs >= 0)),
-               "both_labelled": int(both.sum()), "same_id": int(np.sum(both & (theirs == ours))),
-               "contradictions": int(np.sum(both & (theirs != ours))),
-               "cedar_only": int(np.sum((theirs >= 0) & (ours < 0))),
-               "ours_only": int(np.sum((ours >= 0) & (theirs < 0))),
-               "solve_ms": float(r.solve_ms[i]), "batch_wall_s": round(wall, 3)}
-        if r.attitude is not None and np.isfinite(r.attitude[i, 0]) and sol.summary["attitude"] is not None:
-            a = sol.summary["attitude"]
-            rec["boresight_diff_arcsec"] = _angle_arcsec(radec_to_unit(a["ra_deg"], a["dec_deg"]),
-                                                         radec_to_unit(r.attitude[i, 0], r.attitude[i, 1]))
-            rec["cedar_fov_deg"] = float(r.attitude[i, 3])
-        out.append(rec)
-    return out
+    for f, sol, t in zip(fr, sols, times, strict=True):
+        s = sol.summary
+        ms = round(1e3 * statistics.median(t), 3) if t else None
+        lab = np.asarray(sol.labels)
+        k = np.flatnonzero(lab >= 0)
+        if not s["identified"]:
+            out.append(
+                solver_record(
+                    "not solved",
+                    s["message"],
+                    n_centroids=len(f.xy_px),
+                    solve_ms=ms,
+                    label_ids=lab[k],
+                    _solution=sol,
+                )
+            )
+            continue
+        idx = sol.cat.index_of(lab[k])
+        out.append(
+            solver_record(
+                "solved",
+                s["message"],
+                boresight_radec=wcs_boresight(sol.wcs, cam.width_px, cam.height_px),
+                label_xy_px=f.xy_px[k],
+                label_radec_deg=np.stack([sol.cat.ra_deg[idx], sol.cat.dec_deg[idx]], 1),
+                label_ids=lab[k],
+                n_centroids=len(f.xy_px),
+                solve_ms=ms,
+                labels_all=lab,
+                _solution=sol,
+            )
+        )
+    return out, {
+        "mag_limit": solver.mag_limit,
+        "first_call_s": round(first_s, 2),
+        "n_catalog_stars": len(solver.cat),
+    }
 
 
-def false_positives(cam: Camera, frames, depth, cfg) -> dict:
-    """Random point sets (as many points as the frames) and the frames mirrored, solved as the real
-    ones: how many come back identified (each one is a false positive)."""
-    fp = cfg["false_positive"]
-    rng = np.random.default_rng(int(fp["seed"]))
-    counts = [len(f.xy_px) for f in frames]
-    rand = []
-    for k in range(int(fp["random_sets"])):
-        n = counts[k % len(counts)]
-        xy = rng.uniform([0, 0], [cam.width_px - 1, cam.height_px - 1], (n, 2))
-        rand.append(Frame(np.arange(1, n + 1).astype(str), xy, None, f"random{k}"))
-    mirrored = [Frame(f.point_ids, np.stack([cam.width_px - 1 - f.xy_px[:, 0], f.xy_px[:, 1]], 1), f.flux,
-                      f.file + " (mirrored)") for f in frames]
-    out = {}
-    for name, fr in (("random_point_sets", rand), ("mirrored_frames", mirrored)):
-        sols = solve_frames(fr, cam, catalog=cfg["catalog"], mag_limit=depth, mode=cfg["mode"])
-        k = int(sum(bool(s.summary["identified"]) for s in sols))
-        lo, hi = wilson_interval(k, len(fr))
-        out[name] = {"n": len(fr), "accepted": k, "rate": k / len(fr), "rate_lo": float(lo),
-                     "rate_hi": float(hi)}
-    return out
-
-
-# ------------------------------------------------------------------------------------------- one camera
-
-
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
-def run_camera(name, spec, data_dir: Path, cfg, out_dir: Path) -> dict:
+def plot_ours(path, xy_px, record: dict, image) -> None:
+    """The overlay of one frame: our labels over the image (:func:`mvdt_jax.plot.plot_identification`)."""
     from mvdt_jax.plot import plot_identification
 
-    paths = sorted(glob.glob(str(data_dir / spec["pattern"])))
-    if not paths:
-        raise RealFramesError(f"camera {name}: no file matches {data_dir / spec['pattern']}")
-    ex = cfg["extraction"]
-    images, frames, extract_s, cents = [], [], [], []
-    for p in paths:
-        img = read_image(p)
-        t0 = time.perf_counter()
-        c = extract_centroids(img, threshold_sigma=float(ex["threshold_sigma"]),
-                              min_area_px=int(ex["min_area_px"]), max_sources=int(ex["max_sources"]))
-        extract_s.append(time.perf_counter() - t0)
-        images.append(img)
-        cents.append(c)
-        frames.append(Frame(np.arange(1, len(c.flux) + 1).astype(str), c.xy_px, c.flux, p))
-    shapes = {im.shape for im in images}
-    if len(shapes) != 1:
-        raise RealFramesError(f"camera {name}: frames of different sizes {sorted(shapes)}")
-    h, w = shapes.pop()
-    cam = Camera(float(spec["fov_deg"]), int(w), int(h), parity=cfg["parity"])
-    kw = dict(catalog=cfg["catalog"], mag_limit=cfg["mag_limit"], mode=cfg["mode"])
-    t0 = time.perf_counter()
-    sols = solve_frames(frames, cam, **kw)
-    first_s = time.perf_counter() - t0
-    depth = sols[0].summary["mag_limit"]
-    kw["mag_limit"] = depth
-    batch_s = _median_time(lambda: solve_frames(frames, cam, **kw), int(cfg["repeats"]))
-    solver = Solver(cam, catalog=cfg["catalog"], mag_limit=depth, mode=cfg["mode"],
-                    capacity=max(16, 1 << (max(len(f.xy_px) for f in frames) - 1).bit_length()))
-    solver.solve_many(frames[:1])  # compile
-    solver_s = _median_time(lambda: [solver.solve_many([f]) for f in frames], int(cfg["repeats"]))
-    solver_s /= len(frames)
+    sol = record["_solution"]
+    ids = np.array([str(i + 1) for i in range(len(xy_px))])
+    plot_identification(path, ids, xy_px, sol.labels, sol.summary, sol.att, sol.cat, image=image)
 
-    robust = {}
+
+# ------------------------------------------------------------------------------ our cheap checks
+
+
+def false_positives(camera: dict, counts, cfg: dict, frames) -> dict:
+    """Random point sets (as many points as the frames) and the frames mirrored, solved as the real ones:
+    each one identified is a false positive (a physical camera cannot take a mirrored frame)."""
+    from mvdt_jax.metrics import wilson_interval
+
+    fp = cfg["false_positive"]
+    rng = np.random.default_rng(int(fp["seed"]))
+    w, h = int(camera["width_px"]), int(camera["height_px"])
+    rand = [
+        (rng.uniform([0, 0], [w - 1, h - 1], (counts[k % len(counts)], 2)), None, f"random{k}")
+        for k in range(int(fp["random_sets"]))
+    ]
+    mirrored = [
+        (np.stack([w - 1 - xy[:, 0], xy[:, 1]], 1), flux, f"{name} (mirrored)") for xy, flux, name in frames
+    ]
+    out = {}
+    for name, fr in (("random_point_sets", rand), ("mirrored_frames", mirrored)):
+        if not fr:
+            continue
+        recs, _ = solve_ours(fr, camera, cfg)
+        k = sum(r["status"] == "solved" for r in recs)
+        lo, hi = wilson_interval(k, len(fr))
+        out[name] = {"n": len(fr), "accepted": int(k), "rate_hi": float(hi)}
+    return out
+
+
+def fov_robustness(camera: dict, frames, base: list[dict], cfg: dict) -> dict:
+    """Per FOV change, per frame: with the FOV off by ``fov_errors`` the same labels (where both
+    labelled) and identified; with a factor of ``wrong_fovs`` identified at all (it should not be)."""
+    out = {}
     for err in cfg["fov_errors"]:
-        c2 = Camera(cam.fov_deg * (1 + float(err)), w, h, parity=cam.parity)
-        s2 = solve_frames(frames, c2, **kw)
-        robust[f"{float(err):+.0%}"] = [bool(s.summary["identified"]) and bool(np.all(
-            (s.labels == o.labels) | (s.labels < 0) | (o.labels < 0))) for s, o in zip(s2, sols, strict=True)]
-    for factor in cfg["wrong_fovs"]:
-        c3 = Camera(cam.fov_deg * float(factor), w, h, parity=cam.parity)
-        robust[f"wrong FOV x{float(factor):g} identified"] = [bool(s.summary["identified"]) for s in
-                                                             solve_frames(frames, c3, **kw)]
-    with tempfile.TemporaryDirectory() as tmp:
-        back = []
-        for f, c in zip(frames, cents, strict=True):
-            p = Path(tmp) / (Path(f.file).stem + ".csv")
-            write_centroids_csv(p, c)
-            t = read_centroid_table(p)
-            back.append(Frame(t.point_ids, t.xy_px, t.flux, f.file))
-        s_csv = solve_frames(back, cam, **kw)
-        robust["from_csv_same_labels"] = [bool(np.array_equal(a.labels, b.labels)) for a, b in
-                                          zip(s_csv, sols, strict=True)]
-
-    peer = None
-    if cfg["peer"] == "cedar":
-        from mvdt_jax.peers.common import peer_available
-
-        if peer_available("cedar-solve"):
-            peer = cedar_check(sols[0].cat, cam.fov_deg, frames, cam, sols)
-        else:
-            log.warning("cedar-solve is not set up (.venv-cedar or $MVDT_CEDAR_PYTHON): no cedar check")
-    fp = false_positives(cam, frames, depth, cfg)
-
-    rows = []
-    for i, (p, f, sol, c) in enumerate(zip(paths, frames, sols, cents, strict=True)):
-        s = sol.summary
-        a = s["attitude"]
-        row = {"camera": name, "frame": Path(p).name, "n_detected": int(c.n_detected),
-               "n_points": len(f.xy_px),
-               "extract_ms": round(1e3 * extract_s[i], 1), "mag_limit": depth, "identified": s["identified"],
-               "n_labelled": s["n_identified"], "message": s["message"], "attitude": a,
-               "fov_robust": {k: v[i] for k, v in robust.items()}}
-        if spec.get("astrometry_net"):
-            stem = Path(p).with_suffix("")
-            row["astrometry_net"] = astrometry_net_check(sol, f, cam, f"{stem}.wcs", f"{stem}.corr", cfg)
-        if peer is not None:
-            row["cedar"] = peer[i]
-        rows.append(row)
-        if cfg["figures"]:
-            plot_identification(out_dir / f"{Path(p).stem}.png", f.point_ids, f.xy_px, sol.labels, s, sol.att,
-                                sol.cat, image=images[i])
-        log.info("%s %s: %s", name, Path(p).name, s["message"])
-    return {"camera": name, "fov_deg": cam.fov_deg, "width_px": w, "height_px": h, "mag_limit": depth,
-            "n_catalog_stars": sols[0].summary["n_catalog_stars"], "frames": rows,
-            "time": {"extract_ms_per_image": round(1e3 * statistics.median(extract_s), 2),
-                     "first_call_s": round(first_s, 2),
-                     "batch_ms_per_frame": round(1e3 * batch_s / len(frames), 2),
-                     "solver_ms_per_frame": round(1e3 * solver_s, 2), "repeats": int(cfg["repeats"])},
-            "false_positives": fp}
-
-
-# ------------------------------------------------------------------------------------------- report
-
-
-def _fmt(x, digits=1):
-    return "–" if x is None else f"{x:.{digits}f}"
-
-
-def write_summary(out_dir: Path, cams: list, cfg, env) -> None:
-    lines = ["# Real camera frames", "",
-             "Regenerate: `python experiments/real_frames.py` (config `conf/real_frames.yaml`). Images from "
-             "`../shared/data/real_frames` (ORIGIN.md there); stars found with `sep` "
-             "(`mvdt_jax.image.extract_centroids`), identified by improved MVDT-SI with physical parity and "
-             "the catalog depth chosen from the number of detections (`mvdt_jax.solve.auto_mag_limit`), "
-             f"catalog {cfg['catalog']}. Machine: {env.get('device', '?')}, "
-             f"jax {env.get('jax_version', '?')}, "
-             f"commit {env.get('git_commit', '?')}.", "",
-             "## Frames", "",
-             "| camera | frame | detected / used | depth V | identified | labelled | boresight RA, Dec (deg) "
-             "| roll (deg) | fitted FOV (deg) | rms (px) | FOV -2 % / +2 %: same labels | FOV x0.8 / x1.25 "
-             "| from CSV |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for c in cams:
-        for r in c["frames"]:
-            a = r["attitude"]
-            rb = r["fov_robust"]
-            fov = " / ".join("yes" if rb[k] else "no" for k in rb if k[0] in "+-")
-            wrong = " / ".join("accepted" if rb[k] else "no" for k in rb if k.startswith("wrong"))
-            lines.append(
-                f"| {c['camera']} | {r['frame']} | {r['n_detected']} / {r['n_points']} | "
-                f"{r['mag_limit']:g} | "
-                f"{'yes' if r['identified'] else 'no'} | {r['n_labelled']} | "
-                + ("– | – | – | –" if a is None else
-                   f"{a['ra_deg']:.4f}, {a['dec_deg']:+.4f} | {a['roll_deg']:.3f} | "
-                   f"{a['fitted_fov_deg']:.4f} | "
-                   f"{a['rms_px']:.3f}")
-                + f" | {fov} | {wrong} | {'same labels' if rb['from_csv_same_labels'] else 'differ'} |")
-    lines += ["", "## Against astrometry.net (openstartracker)", "",
-              "Its `.corr` matches: a detection of ours within "
-              f"{cfg['match_px']:g} px of one of its matched field stars, labelled with a catalog star more "
-              f"than {cfg['same_star_arcsec']:g}\" from its index star, is a contradiction. Boresight and "
-              "roll: the "
-              "sky direction of the frame centre and of a point 50 px to its right under its WCS (SIP "
-              "included) and ours.", "",
-              "| frame | its matches | detected by both | same star | contradictions | only it labelled "
-              "| only we labelled | boresight diff (\") | roll diff (\") | plate-scale ratio |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    for c in cams:
-        for r in c["frames"]:
-            an = r.get("astrometry_net")
-            if an is None:
+        recs, _ = solve_ours(frames, {**camera, "fov_deg": camera["fov_deg"] * (1 + float(err))}, cfg)
+        same = []  # True: identified, no label changed; False: lost or changed; None: neither identified
+        for r, b in zip(recs, base, strict=True):
+            if r["status"] != "solved" or b["status"] != "solved":
+                same.append(None if r["status"] == b["status"] else False)
                 continue
-            lines.append(f"| {r['frame']} | {an['n_matched_by_astrometry_net']} | {an['detected_by_both']} | "
-                         f"{an['same_star']} | {an['contradictions']} | {an['astrometry_net_only']} | "
-                         f"{an['ours_only']} | {_fmt(an.get('boresight_diff_arcsec'))} | "
-                         f"{_fmt(an.get('roll_diff_arcsec'))} | {_fmt(an.get('plate_scale_ratio'), 5)} |")
-    if any("cedar" in r for c in cams for r in c["frames"]):
-        lines += ["", "## Against cedar-solve (same centroids, our catalog at the same depth)", "",
-                  "| camera | frame | solved | its labels | both labelled | same id | contradictions | only "
-                  "cedar | only ours | boresight diff (\") |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for c in cams:
-            for r in c["frames"]:
-                p = r.get("cedar")
-                if p is None:
-                    continue
-                lines.append(f"| {c['camera']} | {r['frame']} | {'yes' if p['solved'] else 'no'} | "
-                             f"{p['n_labelled']} | {p['both_labelled']} | {p['same_id']} | "
-                             f"{p['contradictions']} | {p['cedar_only']} | {p['ours_only']} | "
-                             f"{_fmt(p.get('boresight_diff_arcsec'))} |")
-    lines += ["", "## False positives (solved exactly as the real frames)", "",
-              "| camera | random point sets accepted | mirrored frames accepted |", "|---|---|---|"]
-    for c in cams:
-        fp = c["false_positives"]
-        cells = [f"{v['accepted']} of {v['n']} (95 % ≤ {100 * v['rate_hi']:.1f} %)"
-                 for v in (fp["random_point_sets"], fp["mirrored_frames"])]
-        lines.append(f"| {c['camera']} | {cells[0]} | {cells[1]} |")
-    lines += ["", "## Time per frame (this run, medians)", "",
-              "| camera | extraction (ms/image) | batch identification (ms/frame) | Solver, one frame per "
-              "call "
-              "(ms/frame) | first call, compile included (s) |", "|---|---|---|---|---|"]
-    for c in cams:
-        t = c["time"]
-        lines.append(f"| {c['camera']} | {t['extract_ms_per_image']:.1f} | {t['batch_ms_per_frame']:.1f} | "
-                     f"{t['solver_ms_per_frame']:.1f} | {t['first_call_s']:.1f} |")
-    (out_dir / "summary.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+            a, c = r["labels_all"], b["labels_all"]
+            same.append(bool(np.all((a == c) | (a < 0) | (c < 0))))
+        out[f"{float(err):+.0%}"] = same
+    for factor in cfg["wrong_fovs"]:
+        recs, _ = solve_ours(frames, {**camera, "fov_deg": camera["fov_deg"] * float(factor)}, cfg)
+        out[f"x{float(factor):g}"] = [r["status"] == "solved" for r in recs]
+    return out
 
 
-def run_real_frames(cfg: dict) -> list:
-    if cfg["peer"] not in PEERS:
-        raise RealFramesError(f"peer must be one of {PEERS}, got {cfg['peer']!r}")
-    default_dir = ROOT.parent / "shared" / "data" / "real_frames"
-    data_dir = Path(cfg["data_dir"]) if cfg.get("data_dir") else default_dir
-    if not data_dir.is_dir():
-        raise RealFramesError(f"no real frames at {data_dir} (set data_dir=...)")
+# ------------------------------------------------------------------------------ one camera
+
+
+def _timed(fn, repeats: int):
+    """``(fn's first result, median ms of max(1, repeats) calls)``."""
+    res, times = None, []
+    for i in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        r = fn()
+        times.append(time.perf_counter() - t0)
+        res = r if i == 0 else res
+    return res, round(1e3 * statistics.median(times), 3)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"
+
+
+class _Stages:
+    """Wall time per stage of one camera (seconds), for the log and the JSON: where a run's time goes."""
+
+    def __init__(self, name: str):
+        self.name, self.s, self.t = name, {}, time.perf_counter()
+
+    def done(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.s[stage] = round(self.s.get(stage, 0.0) + now - self.t, 1)
+        self.t = now
+        log.info("%s: %s took %.1f s", self.name, stage, self.s[stage])
+
+
+def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tuple[list[dict], dict]:
+    """Every solver on every frame of one camera; per-frame rows and the camera's summary."""
+    from mvdt_jax.image import read_image
+
+    st = _Stages(group.name)
+
+    reps = int(cfg["repeats"])
+    w, h, fov = group.width_px, group.height_px, group.fov_deg
+    camera = {"fov_deg": fov, "width_px": w, "height_px": h}
+    rows, images, ours_in, t3_in = [], [], [], []
+    for f in group.frames:
+        row = {
+            "camera": group.name,
+            "folder": f.folder,
+            "frame": f.name,
+            "width_px": w,
+            "height_px": h,
+            "fov_deg": fov,
+            "frame_fov_deg": f.fov_deg,
+            "fov_source": f.fov_source,
+            "truth": None
+            if f.truth is None
+            else {"sip": f.truth.sip, "plate_scale_arcsec": f.truth.plate_scale_arcsec},
+            "solvers": {},
+        }
+        rows.append(row)
+        images.append(read_image(f.path))
+    run = {k: status[k] is None for k in SOLVERS}
+    for k in SOLVERS:
+        if status[k] is not None:
+            for row in rows:
+                row["solvers"][k] = absent(*status[k])
+    cam_info = {
+        "name": group.name,
+        "folder": group.folder,
+        "width_px": w,
+        "height_px": h,
+        "fov_deg": fov,
+        "n_frames": len(rows),
+        "fov_sources": sorted({f.fov_source for f in group.frames}),
+        "stage_s": st.s,
+    }
+    st.done("reading images")
+
+    # ours: extraction per image, then the solver (one call per frame)
+    for img in images:
+        (xy, flux), ms = _timed(lambda img=img: extract_ours(img, cfg), reps)
+        ours_in.append((xy, flux, ms))
+    if run["mvdt-jax"]:
+        try:
+            recs, info = solve_ours(
+                [(xy, fl, r["frame"]) for (xy, fl, _), r in zip(ours_in, rows, strict=True)],
+                camera,
+                cfg,
+                repeats=reps,
+            )
+            cam_info["ours"] = info
+            for rec, (_, _, ems), row in zip(recs, ours_in, rows, strict=True):
+                rec["extract_ms"] = ems
+                rec["total_ms"] = None if rec["solve_ms"] is None else ems + rec["solve_ms"]
+                row["solvers"]["mvdt-jax"] = rec
+        except Exception as exc:  # a library failure on this camera is reported, the run goes on
+            log.exception("mvdt-jax on %s", group.name)
+            for row in rows:
+                row["solvers"]["mvdt-jax"] = absent("error", _one_line(exc))
+    st.done("mvdt-jax")
+
+    # tetra3rs: its extraction, its solver on its own and on our centroids
+    t3 = peers.get("tetra3rs")
+    if t3 is not None and (run["tetra3rs"] or run["tetra3rs-ours"] or run["cedar-tetra3rs"]):
+        for img, row, (oxy, ofl, oms) in zip(images, rows, ours_in, strict=True):
+            try:
+                xy, b, ems = t3.extract(img, reps)
+                t3_in.append((xy, b, ems))
+                if run["tetra3rs"]:
+                    row["solvers"]["tetra3rs"] = t3.solve(xy, b, w, h, fov, reps, extract_ms=ems)
+                if run["tetra3rs-ours"]:
+                    row["solvers"]["tetra3rs-ours"] = t3.solve(oxy, ofl, w, h, fov, reps, extract_ms=oms)
+            except Exception as exc:  # tetra3rs raises plain exceptions for bad input
+                t3_in.append(None)
+                for k in ("tetra3rs", "tetra3rs-ours"):
+                    if run[k] and k not in row["solvers"]:
+                        row["solvers"][k] = absent("error", _one_line(exc))
+        cam_info["tetra3rs_database_s"] = t3.build_s.get(round(float(fov), 4))
+    st.done("tetra3rs")
+
+    # cedar-solve: one worker call per camera (and repeat) for each centroid source
+    cedar = peers.get("cedar-solve")
+    for key, source in (("cedar-tetra3rs", t3_in), ("cedar-ours", ours_in)):
+        if cedar is None or not run[key]:
+            continue
+        ok = [i for i, s in enumerate(source) if s is not None]
+        try:
+            recs = cedar.solve([source[i] for i in ok], w, h, fov, reps)
+            for i, rec in zip(ok, recs, strict=True):
+                rows[i]["solvers"][key] = rec
+        except (PeerError, OSError, ValueError) as exc:
+            for i in ok:
+                rows[i]["solvers"][key] = absent("error", _one_line(exc))
+        for row in rows:
+            row["solvers"].setdefault(key, absent("error", "no tetra3rs centroids for this frame"))
+        cam_info["cedar_database"] = cedar.database_used.get(round(float(fov), 4))
+        st.done(key)
+
+    # astrometry.net: one solve-field process per image
+    if run["astrometry.net"]:
+        for img, row in zip(images, rows, strict=True):
+            try:
+                row["solvers"]["astrometry.net"] = solve_field(img, fov, cfg["astrometry_net"], row["frame"])
+            except (OSError, ValueError) as exc:
+                row["solvers"]["astrometry.net"] = absent("error", _one_line(exc))
+        st.done("astrometry.net")
+
+    # the verdicts: truth where there is one, agreement between solvers where not
+    sc = cfg["scoring"]
+    for f, row in zip(group.frames, rows, strict=True):
+        for rec in row["solvers"].values():
+            rec.update(score(rec, f.truth, float(sc["wrong_solution_px"]), float(sc["wrong_label_px"])))
+        if f.truth is None:
+            tol = float(sc["wrong_solution_px"]) * nominal_scale_arcsec(fov, w)
+            for k, v in agreement(row["solvers"], tol).items():
+                row["solvers"][k]["agrees"] = v
+
+    # our cheap checks and the overlays
+    ours = [r["solvers"].get("mvdt-jax") for r in rows]
+    if run["mvdt-jax"] and all(o is not None and o["status"] != "error" for o in ours):
+        frames = [(xy, fl, r["frame"]) for (xy, fl, _), r in zip(ours_in, rows, strict=True)]
+        try:
+            cam_info["false_positives"] = false_positives(
+                camera, [len(x) for x, _, _ in ours_in], cfg, frames
+            )
+            st.done("false positives")
+            robust = fov_robustness(camera, frames, ours, cfg)
+            st.done("FOV checks")
+            for i, row in enumerate(rows):
+                row["fov_robust"] = {k: v[i] for k, v in robust.items()}
+        except Exception as exc:  # checks failing must not lose the frames' results
+            log.exception("checks on %s", group.name)
+            cam_info["checks_error"] = _one_line(exc)
+        if cfg["figures"]:
+            for img, row, (xy, _, _) in zip(images, rows, ours_in, strict=True):
+                try:
+                    plot_ours(out_dir / f"{Path(row['frame']).stem}.png", xy, row["solvers"]["mvdt-jax"], img)
+                except Exception as exc:  # an overlay is a picture; its failure is noted, nothing more
+                    row["overlay_error"] = _one_line(exc)
+            st.done("overlays")
+    for row in rows:
+        log.info("%s: %s", row["frame"], ", ".join(f"{k} {v['status']}" for k, v in row["solvers"].items()))
+    return rows, cam_info
+
+
+# ------------------------------------------------------------------------------ the run
+
+
+def check_config(cfg: dict) -> None:
+    unknown = [s for s in cfg["solvers"] if s not in SOLVERS]
+    if unknown:
+        raise RealFramesError(
+            f"solvers: unknown {', '.join(map(str, unknown))} (known: {', '.join(SOLVERS)})"
+        )
+    for key in ("wrong_solution_px", "wrong_label_px"):
+        v = cfg["scoring"][key]
+        if not (isinstance(v, int | float) and v > 0):
+            raise RealFramesError(f"scoring.{key} must be a positive number of pixels, got {v!r}")
+    if not (isinstance(cfg["repeats"], int) and cfg["repeats"] >= 1):
+        raise RealFramesError(f"repeats must be an integer >= 1, got {cfg['repeats']!r}")
+    if cfg["tetra3rs"]["database"] not in ("gaia", "hipparcos"):
+        raise RealFramesError(
+            f"tetra3rs.database must be gaia or hipparcos, got {cfg['tetra3rs']['database']!r}"
+        )
+    if cfg["tetra3rs"]["extractor"] not in ("full", "fast"):
+        raise RealFramesError(
+            f"tetra3rs.extractor must be full or fast, got {cfg['tetra3rs']['extractor']!r}"
+        )
+    if cfg["cedar"]["database"] not in ("auto", "bundled", "hipparcos"):
+        raise RealFramesError(
+            f"cedar.database must be auto, bundled or hipparcos, got {cfg['cedar']['database']!r}"
+        )
+
+
+def solver_status(cfg: dict, avail: dict) -> dict:
+    """``{solver: None | (status, reason)}``: None where it runs; "not run" (left out of ``solvers``)
+    or "not installed" (a peer it needs is missing) otherwise."""
+    out = {}
+    for k in SOLVERS:
+        missing = [avail[p] for p in NEEDS[k] if avail.get(p)]
+        if k not in cfg["solvers"]:
+            out[k] = ("not run", f"{k} is not in solvers")
+        elif missing:
+            out[k] = ("not installed", "; ".join(missing))
+        else:
+            out[k] = None
+    return out
+
+
+def run_real_frames(cfg: dict, avail: dict | None = None) -> dict:
+    """The whole experiment (a pure function of ``cfg``; ``avail`` overrides :func:`availability`, for
+    tests). Returns the document written to ``summary.json``."""
+    t_start = time.perf_counter()
+    check_config(cfg)
+    data_dir = (
+        Path(cfg["data_dir"]) if cfg.get("data_dir") else ROOT.parent / "shared" / "data" / "real_frames"
+    )
+    try:
+        found = discover_frames(data_dir, cfg.get("folders") or {})
+    except FrameDataError as exc:
+        raise RealFramesError(str(exc)) from None
+    if not found:
+        raise RealFramesError(f"no image files under {data_dir}/*/")
+    from mvdt_jax import compile_cache
+
     compile_cache.enable(compile_cache.resolve(cfg.get("compilation_cache")))
     out_dir = Path(cfg["out_dir"])
-    if not out_dir.is_absolute():
-        out_dir = ROOT / out_dir
+    out_dir = out_dir if out_dir.is_absolute() else ROOT / out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
+    avail = availability(cfg) if avail is None else avail
+    status = solver_status(cfg, avail)
+    peers = {}
+    if status["tetra3rs"] is None or status["tetra3rs-ours"] is None or status["cedar-tetra3rs"] is None:
+        peers["tetra3rs"] = Tetra3rs(cfg["tetra3rs"])
+    if status["cedar-tetra3rs"] is None or status["cedar-ours"] is None:
+        peers["cedar-solve"] = Cedar(cfg["cedar"])
+    rows, cams = [], []
+    for f in found:
+        if f.error is not None:
+            log.warning("%s: %s", f.path, f.error)
+            rows.append(
+                {"camera": None, "folder": f.folder, "frame": f.name, "error": f.error, "solvers": {}}
+            )
+    for group in group_cameras(found, float(cfg["camera_fov_tolerance"])):
+        log.info("camera %s: %d frames", group.name, len(group.frames))
+        r, c = run_camera(group, cfg, status, peers, out_dir)
+        rows += r
+        cams.append(c)
     env = environment()
-    cams = [run_camera(name, spec, data_dir, cfg, out_dir) for name, spec in cfg["cameras"].items()]
-    write_summary(out_dir, cams, cfg, env)
-    doc = {"experiment": "real_frames", "config": _jsonable(cfg), "environment": env,
-           "library": mj.__version__,
-           "cameras": _jsonable(cams)}
-    (out_dir / "summary.json").write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    print(f"wrote {out_dir / 'summary.md'}")
-    return cams
+    doc = {
+        "experiment": "real_frames",
+        "config": cfg,
+        "environment": env,
+        "data_dir": str(data_dir),
+        "availability": avail,
+        "solver_status": status,
+        "cameras": cams,
+        "frames": sorted(rows, key=lambda r: (r["folder"], r["frame"])),
+        "wall_s": round(time.perf_counter() - t_start, 1),
+    }
+    write_report(out_dir, doc)
+    text = json.dumps(_strip_private(doc), default=_jsonable, indent=1)
+    (out_dir / "summary.json").write_text(text + "\n", encoding="utf-8")
+    print(f"wrote {out_dir / 'summary.md'} ({doc['wall_s']:.0f} s)")
+    return doc
+
+
+def _strip_private(x):
+    """``x`` without the keys that start with ``_`` (live library objects, not results)."""
+    if isinstance(x, dict):
+        return {k: _strip_private(v) for k, v in x.items() if not str(k).startswith("_")}
+    if isinstance(x, list | tuple):
+        return [_strip_private(v) for v in x]
+    return x
 
 
 def _main():
@@ -408,8 +525,8 @@ def _main():
     def main(cfg):
         try:
             run_real_frames(OmegaConf.to_container(cfg, resolve=True))
-        except (RealFramesError, ValueError) as exc:
-            print(f"error: {exc}", file=sys.stderr)
+        except (RealFramesError, ValueError, OSError) as exc:
+            print(f"error: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}", file=sys.stderr)
             sys.exit(2)
 
     main()
