@@ -197,9 +197,9 @@ def false_positives(camera: dict, counts, cfg: dict, frames) -> dict:
         if not fr:
             continue
         recs, _ = solve_ours(fr, camera, cfg)
-        k = sum(r["status"] == "solved" for r in recs)
-        lo, hi = wilson_interval(k, len(fr))
-        out[name] = {"n": len(fr), "accepted": int(k), "rate_hi": float(hi)}
+        hits = [(f[2], r["message"]) for f, r in zip(fr, recs, strict=True) if r["status"] == "solved"]
+        lo, hi = wilson_interval(len(hits), len(fr))
+        out[name] = {"n": len(fr), "accepted": len(hits), "rate_hi": float(hi), "accepted_sets": hits}
     return out
 
 

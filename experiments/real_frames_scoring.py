@@ -149,7 +149,8 @@ def score(record: dict, truth: Truth | None, wrong_solution_px: float, wrong_lab
         out["labels_checked"] = int(len(xy))
         fin = off[np.isfinite(off)]
         out["label_offset_median_px"] = float(np.median(fin)) if len(fin) else None
-        out["label_offsets_px"] = [round(float(x), 3) for x in off]  # to re-score at another tolerance
+        # every offset (None: behind the truth's camera), to re-score at another tolerance
+        out["label_offsets_px"] = [round(float(x), 3) if np.isfinite(x) else None for x in off]
     else:
         out["wrong_labels"] = 0
     return out

@@ -91,7 +91,8 @@ def test_wrong_label_rule_with_sip(tmp_path):
     assert np.hypot(*(lin[0] - proj[0])) > 4.0
     bore = wcs_boresight(t.wcs, W, H)
     xy = proj + [[2.0, 0.0], [0.0, 0.0], [0.0, 3.5]]  # 2 px: right; 3.5 px: wrong
-    s = score(solver_record("solved", boresight_radec=bore, label_xy_px=xy, label_radec_deg=stars), t, 5.0, 3.0)
+    rec = solver_record("solved", boresight_radec=bore, label_xy_px=xy, label_radec_deg=stars)
+    s = score(rec, t, 5.0, 3.0)
     assert (s["wrong_labels"], s["labels_checked"]) == (1, 3)
     back = np.array([[(bore[0] + 180.0) % 360.0, -bore[1]]])  # behind the camera: wrong, not folded in
     s = score(solver_record("solved", boresight_radec=bore, label_xy_px=[[400, 300]], label_radec_deg=back),
@@ -104,7 +105,8 @@ def test_wrong_label_rule_with_sip(tmp_path):
 
 def test_agreement():
     rec = lambda rd: solver_record("solved", boresight_radec=rd)  # noqa: E731
-    recs = {"a": rec((10.0, 5.0)), "b": rec((10.0, 5.001)), "c": rec((40.0, 5.0)), "d": solver_record("not solved")}
+    recs = {"a": rec((10.0, 5.0)), "b": rec((10.0, 5.001)), "c": rec((40.0, 5.0))}
+    recs["d"] = solver_record("not solved")
     assert agreement(recs, tol_arcsec=10.0) == {"a": True, "b": True, "c": False}
     assert agreement({"a": recs["a"], "c": recs["c"]}, 10.0) == {"a": None, "c": None}
     assert agreement({"a": recs["a"]}, 10.0) == {"a": None}
@@ -182,7 +184,8 @@ def test_missing_peers_are_columns(tmp_path):
     row = next(r for r in saved["frames"] if r["frame"] == "a.png")
     assert row["solvers"]["mvdt-jax"]["status"] == "not run"
     assert row["solvers"]["cedar-tetra3rs"]["status"] == "not run"
-    assert {row["solvers"][k]["status"] for k in ("tetra3rs", "cedar-ours", "astrometry.net")} == {"not installed"}
+    peers = ("tetra3rs", "cedar-ours", "astrometry.net")
+    assert {row["solvers"][k]["status"] for k in peers} == {"not installed"}
     assert doc["summary"]["tetra3rs"]["status"] == "not installed"
 
 
