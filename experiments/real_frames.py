@@ -20,7 +20,8 @@ against the truth WCS, SIP included; agreement between solvers where there is no
 this machine's, medians of ``repeats`` after compilation, measured in this run. Cheap checks of ours
 kept from the earlier experiment: random point sets and mirrored frames (each one identified is a false
 positive) and the FOV off by a few percent (same labels) or by a wrong factor (not identified).
-Writes ``summary.md``, ``summary.json`` and an overlay per frame (ours) to ``out_dir``.
+Writes ``summary.md``, ``summary.json`` and an overlay per frame (ours, ``<folder>/<stem>.png``) to
+``out_dir``.
 """
 
 from __future__ import annotations
@@ -396,8 +397,12 @@ def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tu
             cam_info["checks_error"] = _one_line(exc)
         if cfg["figures"]:
             for img, row, (xy, _, _) in zip(images, rows, ours_in, strict=True):
+                # one folder per camera folder: frames of other cameras may share a file name
+                path = out_dir / row["folder"] / f"{Path(row['frame']).stem}.png"
                 try:
-                    plot_ours(out_dir / f"{Path(row['frame']).stem}.png", xy, row["solvers"]["mvdt-jax"], img)
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    plot_ours(path, xy, row["solvers"]["mvdt-jax"], img)
+                    row["overlay"] = str(path.relative_to(out_dir))
                 except Exception as exc:  # an overlay is a picture; its failure is noted, nothing more
                     row["overlay_error"] = _one_line(exc)
             st.done("overlays")

@@ -11,6 +11,7 @@ A frame that cannot be read or has no field of view is kept with its error, so t
 
 from __future__ import annotations
 
+import logging
 import statistics
 import warnings
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+log = logging.getLogger("real_frames")
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".jpg", ".jpeg", ".bmp", ".fits", ".fit", ".fts")
 
 
@@ -109,14 +111,14 @@ def discover_frames(data_dir: Path, folders_cfg: dict, suffixes=IMAGE_SUFFIXES) 
     """Every image under ``data_dir/<folder>/`` (sorted), with its size, FOV and truth where present.
 
     A folder's config entry may give ``fov_deg`` (used for frames without a ``.wcs``); an entry for a
-    folder that is not there is an error (a typo would otherwise silently drop its frames)."""
+    folder that is not there is logged (a typo shows as that warning and as frames without a FOV)."""
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
         raise FrameDataError(f"no real frames at {data_dir} (set data_dir=...)")
     folders = sorted(p for p in data_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
     unknown = sorted(set(folders_cfg or {}) - {p.name for p in folders})
-    if unknown:
-        raise FrameDataError(f"folders: {', '.join(unknown)} not found under {data_dir}")
+    if unknown:  # another data_dir (a held-back set) need not have every folder: said, not fatal
+        log.warning("folders: %s not under %s (their settings are unused)", ", ".join(unknown), data_dir)
     out = []
     for folder in folders:
         spec = (folders_cfg or {}).get(folder.name) or {}

@@ -228,8 +228,8 @@ def write_report(out_dir: Path, doc: dict) -> None:
     lines += [
         "## Per frame",
         "",
-        "Cell (with truth): boresight error · labels (wrong ones) · ms per image (extraction + solve); "
-        "(without truth): agreement · labels · ms. `–`: not solved.",
+        "Frame names link to our overlay. Cell (with truth): boresight error · labels (wrong ones) · ms per "
+        "image (extraction + solve); (without truth): agreement · labels · ms. `–`: not solved.",
         "",
     ]
     prow = []
@@ -243,7 +243,7 @@ def write_report(out_dir: Path, doc: dict) -> None:
         prow.append(
             [
                 r["folder"],
-                r["frame"],
+                f"[{r['frame']}]({r['overlay']})" if r.get("overlay") else r["frame"],  # to its overlay
                 f"{r['width_px']}x{r['height_px']}",
                 "none" if t is None else ("TAN-SIP" if t["sip"] else "TAN"),
             ]

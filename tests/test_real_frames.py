@@ -151,8 +151,7 @@ def test_discovery_and_cameras(tmp_path):
     assert abs(cams[0].fov_deg - 10.05) < 1e-6
     none = discover_frames(tmp_path, {})
     assert "no field of view" in {f.name: f for f in none}["x.png"].error
-    with pytest.raises(ValueError, match="camC"):
-        discover_frames(tmp_path, {"camC": {"fov_deg": 5}})
+    assert len(discover_frames(tmp_path, {"camC": {"fov_deg": 5}})) == 5  # another data set: a warning
 
 
 def base_config(tmp_path, **kw):
