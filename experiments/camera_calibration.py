@@ -2,7 +2,7 @@
 
     python experiments/camera_calibration.py        # -> results/tables/camera_calibration.{md,json}
 
-For each camera of ``conf/real_frames.yaml`` the frames are solved as ``experiments/real_frames.py``
+For each camera of ``conf/camera_calibration.yaml`` the frames are solved as ``experiments/real_frames.py``
 solves them (sep centroids, improved MVDT-SI, automatic depth), and the Hipparcos stars to V <= 9
 (``SKY_MAG``) are projected through each frame's fitted camera. A catalog star "is detected" when a
 centroid lies within ``MATCH_PX`` of it. Measured per camera:
@@ -258,7 +258,7 @@ def write_table(out: Path, cams: list, env: dict, sims: list | None = None,
 def main() -> list:
     from omegaconf import OmegaConf
 
-    cfg = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "real_frames.yaml"), resolve=False)
+    cfg = OmegaConf.to_container(OmegaConf.load(ROOT / "conf" / "camera_calibration.yaml"), resolve=False)
     data_dir = ROOT.parent / "shared" / "data" / "real_frames"
     if not data_dir.is_dir():
         print(f"error: no real frames at {data_dir}", file=sys.stderr)
