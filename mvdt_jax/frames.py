@@ -287,18 +287,21 @@ class Solver:
             frame = Frame(ids, xy, None if flux is None else np.asarray(flux, np.float64))
         return self.solve_many([frame])[0]
 
-    def solve_many(self, frames: Sequence[Frame]) -> list[FrameSolution]:
+    def solve_many(self, frames: Sequence[Frame], _trial: int = 1) -> list[FrameSolution]:
         """Identify ``frames`` -> one :class:`FrameSolution` each: one call of the identifier for all at
         the depth :meth:`depth` chooses; then, with an automatic depth, the frames left unidentified are
         tried again deeper and shallower (:data:`RETRY_STEPS_MAG`) while ``retry_budget_s`` lasts. Each
-        summary lists what was tried (``depths_tried``)."""
+        summary lists what was tried (``depths_tried``). Every attempt is one more chance for a chance
+        match: the ``k``-th accepts a false-alarm probability of ``MAX_FALSE_ALARM / k`` only (so all
+        of them together stay near ``MAX_FALSE_ALARM``: ``sum 1/k`` is about 2 for the first four)."""
         frames = [self._trim(f) for f in _check_frames(frames)]
         if not frames:
             return []
         if self.fov_range_deg is not None:
             return self._search_fov(frames)
         depth, rule = self.depth([len(f.xy_px) for f in frames])
-        out = self._solve_at(frames, depth, rule)
+        trial = int(_trial)
+        out = self._solve_at(frames, depth, rule, MAX_FALSE_ALARM / trial)
         tried = [[_attempt(s)] for s in out]
         t0 = time.perf_counter()  # the budget of the retries (the first attempt may compile)
         for step in (RETRY_STEPS_MAG if rule not in ("given", "fixed") else ()):
@@ -312,7 +315,9 @@ class Solver:
                     out[i].summary["notes"].append(f"not retried at other depths: the "
                                                    f"{self.retry_budget_s:g} s budget is spent")
                 break
-            again = self._solve_at([frames[i] for i in todo], d, f"retry {step:+g} from {depth:g}")
+            trial += 1
+            again = self._solve_at([frames[i] for i in todo], d, f"retry {step:+g} from {depth:g}",
+                                   MAX_FALSE_ALARM / trial)
             for i, s in zip(todo, again, strict=True):
                 tried[i].append(_attempt(s))
                 if s.summary["identified"]:
@@ -324,21 +329,17 @@ class Solver:
     def _search_fov(self, frames: list) -> list[FrameSolution]:
         """Frames of a camera whose FOV is not known: solved in turn with the FOVs of
         :func:`fov_ladder` over the range (each a camera of that FOV, the identifier not told the focal
-        length), every frame keeping the first identified solution, whose fitted FOV it reports."""
-        t0 = time.perf_counter()
+        length), every frame keeping the first identified solution, whose fitted FOV it reports. The
+        ladder bounds the search; each FOV's depth retries have the time budget."""
         out: list = [None] * len(frames)
         tried: list = [[] for _ in frames]
-        for fov in fov_ladder(*self.fov_range_deg):
+        for j, fov in enumerate(fov_ladder(*self.fov_range_deg)):
             todo = [i for i, s in enumerate(out) if s is None or not s.summary["identified"]]
             if not todo:
                 break
-            if time.perf_counter() - t0 > self.retry_budget_s and all(out[i] is not None for i in todo):
-                for i in todo:
-                    out[i].summary["notes"].append(f"FOV search stopped: the {self.retry_budget_s:g} s "
-                                                   "budget is spent")
-                break
             band = self._band(fov)
-            for i, sol in zip(todo, band.solve_many([frames[i] for i in todo]), strict=True):
+            first = 1 + j * (1 + len(RETRY_STEPS_MAG))  # at most this many attempts came before
+            for i, sol in zip(todo, band.solve_many([frames[i] for i in todo], _trial=first), strict=True):
                 tried[i] += [dict(t, fov_deg=round(fov, 3)) for t in sol.summary["depths_tried"]]
                 if out[i] is None or sol.summary["identified"]:
                     out[i] = sol
@@ -358,8 +359,9 @@ class Solver:
                                       _fov_known=False)
         return self._bands[fov]
 
-    def _solve_at(self, frames: list, depth, depth_rule: str) -> list[FrameSolution]:
-        """``frames`` identified in one call of the identifier with the catalog at ``depth``."""
+    def _solve_at(self, frames: list, depth, depth_rule: str, alpha: float) -> list[FrameSolution]:
+        """``frames`` identified in one call of the identifier with the catalog at ``depth``, a solution
+        kept when its false-alarm probability is at most ``alpha``."""
         t0 = time.perf_counter()
         counts = np.array([len(f.xy_px) for f in frames])
         cat, db = self.database(depth)
@@ -383,7 +385,8 @@ class Solver:
         rejects = not (self.identifier.family == "mvdt" and mode == "faithful")
         context = dict(camera=self.camera, cat=cat, catalog=self.catalog, depth=depth, depth_rule=depth_rule,
                        mode=mode, lam=lam, rejects_chance=rejects, time_s=elapsed / b,
-                       fov_known=self._fov_known, use_brightness=self.use_brightness)
+                       fov_known=self._fov_known, use_brightness=self.use_brightness,
+                       per_point=hypotheses_per_point(ident), alpha=alpha)
         out = []
         for i, f in enumerate(frames):
             n = len(f.xy_px)
@@ -500,18 +503,29 @@ def catalog_stars_in_frame(att, cat, camera: Camera, mirrored: bool) -> int:
 
 
 def coincidence_probability(n_points: int, n_matched: int, n_catalog: int, radius_px: float,
-                            area_px2: float) -> float:
+                            area_px2: float, per_point: int = 1) -> float:
     """An upper bound on the chance that ``n_points`` random points in a frame of ``area_px2`` pixels
     match ``n_matched`` or more of the ``n_catalog`` catalog stars in it within ``radius_px``, over the
-    ``n_points**2`` hypotheses (references x candidates) a search may try: ``min(1, n_points**2 *
-    P(X >= n_matched))`` with ``X ~ Binomial(n_catalog, 1 - exp(-n_points pi r^2 / area))``. A true
-    solution has many stars matched to a fraction of a pixel (vanishing chance); a wrong one found
-    among dense catalog stars and many points has a few matches at a few pixels."""
+    ``n_points**2 * per_point`` hypotheses a search may try (every point a reference, each with
+    ``per_point`` candidate views and stars, against every point): ``min(1, hypotheses * P(X >=
+    n_matched))`` with ``X ~ Binomial(n_catalog, 1 - exp(-n_points pi r^2 / area))``. A true solution has
+    many stars matched to a fraction of a pixel (vanishing chance); a wrong one found among dense catalog
+    stars and many points has a few matches at a few pixels."""
     from scipy.stats import binom
 
     p = -math.expm1(-n_points * math.pi * radius_px**2 / area_px2)
     tail = float(binom.sf(n_matched - 1, max(n_catalog, n_matched), p))
-    return min(1.0, float(n_points) ** 2 * tail)
+    return min(1.0, float(n_points) ** 2 * per_point * tail)
+
+
+def hypotheses_per_point(ident) -> int:
+    """How many hypotheses an identifier forms per reference point (views x candidates per view):
+    MVDT-SI's ``views * n_cand`` (improved mode's one-missing-neighbour candidates too); 1 for the
+    others, whose searches this does not model."""
+    cfg = getattr(getattr(ident, "improved", ident), "config", None)
+    if cfg is None:
+        return 1
+    return cfg.views * cfg.n_cand * (2 if cfg.skip else 1)
 
 
 def brightness_probability(flux, mags) -> float | None:
@@ -557,7 +571,8 @@ def _unidentified_message(n: int, n_labelled: int, reason: int, rejects_chance: 
 
 def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera: Camera, cat, catalog, depth,
                     depth_rule, mode, lam, rejects_chance: bool, time_s, fov_known: bool = True,
-                    use_brightness: bool = True) -> FrameSolution:
+                    use_brightness: bool = True, per_point: int = 1, alpha: float = MAX_FALSE_ALARM
+                    ) -> FrameSolution:
     """Summary and outputs of one frame after the batched identification."""
     n = len(f.xy_px)
     labels = np.asarray(labels, np.int64)
@@ -578,7 +593,7 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
         n_cat = catalog_stars_in_frame(att, cat, camera, mirrored)
         radius_px = max(CHANCE_RADIUS_MIN_PX, CHANCE_RADIUS_RMS * rms_px)
         chance = coincidence_probability(n, n_labelled, n_cat, radius_px,
-                                         float(camera.width_px) * float(camera.height))
+                                         float(camera.width_px) * float(camera.height), per_point)
         if f.flux is not None:
             lab = labels >= 0
             mags = np.asarray(cat.magnitudes)[cat.index_of(labels[lab])]
@@ -590,10 +605,9 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
     if not fov_known and chance is not None and rms_px > MAX_RMS_PX and rejects_chance:
         # the identifier's residual limit was that of the FOV tried, not of the one fitted
         message = f"not identified: residual RMS {rms_px:.2f} px is above {MAX_RMS_PX:g} px"
-    elif chance is not None and chance > MAX_FALSE_ALARM and rejects_chance:
+    elif chance is not None and chance > alpha and rejects_chance:
         message = (f"not identified: {n_labelled} matches at {rms_px:.2f} px RMS among {n_cat} catalog stars "
-                   f"in the frame could be chance (false-alarm probability {chance:.1e} > "
-                   f"{MAX_FALSE_ALARM:g})")
+                   f"in the frame could be chance (false-alarm probability {chance:.1e} > {alpha:.2g})")
     elif chance is not None:
         ok = True
         ra, dec = unit_to_radec(rays)
@@ -610,8 +624,8 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
         rms_px = float(att.rms_arcsec) / float(att.plate_scale_arcsec)
         fov_dev = float(att.fov_deg) / float(camera.horizontal_fov_deg) - 1.0
         plausible = (rms_px <= WARN_RMS_PX and (abs(fov_dev) <= WARN_FOV_DEVIATION or not fov_known)
-                     and chance <= MAX_FALSE_ALARM)
-        if chance > MAX_FALSE_ALARM:
+                     and chance <= alpha)
+        if chance > alpha:
             notes.append(f"{n_labelled} matches at {rms_px:.2f} px RMS could be chance (false-alarm "
                          f"probability {chance:.1e}): the labels are probably wrong")
         if rms_px > WARN_RMS_PX:
