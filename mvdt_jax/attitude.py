@@ -488,7 +488,12 @@ def fov_deg_for_width(attitude: Attitude, width):
 
 
 def camera_rays(attitude: Attitude, xy):
-    """Unit camera-frame rays ``[..., N, 3]`` of points ``xy [..., N, 2]`` (same frame as the fit)."""
+    """Unit camera-frame rays ``[..., N, 3]`` of points ``xy [..., N, 2]`` (same frame as the fit); a
+    :class:`mvdt_jax.distortion.DistortedAttitude` undistorts the points first."""
+    if hasattr(attitude, "k1"):  # checked while tracing: the pinhole path below is unchanged
+        from .distortion import distorted_camera_rays
+
+        return distorted_camera_rays(attitude, xy)
     xy = jnp.asarray(xy, jnp.float32)
     dxy = xy - attitude.centre_xy[..., None, :]
     f = jnp.broadcast_to(attitude.focal[..., None, None], dxy.shape[:-1] + (1,))
@@ -505,7 +510,14 @@ def project_catalog(attitude: Attitude, unit_vectors):
     """Project sky unit vectors ``[K, 3]`` (or ``[..., K, 3]``) into this map's frame.
 
     Returns ``(xy [..., K, 2], in_front [..., K])``: input units of the fit (right-handed; flip y back
-    for an image), ``in_front`` False for stars at or behind the image plane (their ``xy`` is 0)."""
+    for an image), ``in_front`` False for stars at or behind the image plane (their ``xy`` is 0). A
+    :class:`mvdt_jax.distortion.DistortedAttitude` gives distorted (observed) positions, and ``in_front``
+    is also False beyond the fold of its polynomial
+    (:func:`mvdt_jax.distortion.project_catalog_distorted`)."""
+    if hasattr(attitude, "k1"):
+        from .distortion import project_catalog_distorted
+
+        return project_catalog_distorted(attitude, unit_vectors)
     rot, v = attitude.rotation, jnp.asarray(unit_vectors, jnp.float32)
     # u = v rot (camera frame), written out: a [K, 3] x [3, 3] product lowers to a batched dot under
     # vmap, which costs more than its arithmetic (as in _mat3_apply)

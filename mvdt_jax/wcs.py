@@ -26,6 +26,7 @@ without ``RADESYS``) are read as ICRS (the frames differ by tens of milliarcseco
 from __future__ import annotations
 
 import datetime as _dt
+import math
 import os
 import warnings
 from typing import NamedTuple
@@ -38,6 +39,7 @@ from astropy.wcs import WCS, FITSFixedWarning
 from mvdt_jax.geometry import radec_to_unit, tangent_basis, unit_to_radec
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
+SIP_INVERSE_TOL_PX = 1e-3  # largest error of the fitted inverse SIP polynomials (AP/BP) over the frame
 ORTHONORMAL_TOL = 1e-4  # |R^T R - I| accepted as a rotation; float32 attitudes sit far below it
 
 
@@ -190,8 +192,8 @@ def _frame_size(header: fits.Header | None, w: WCS, width_px, height_px) -> tupl
 
 
 def tan_wcs_header(rotation, focal_px, centre_px, width_px, height_px, *, date_obs=None,
-                   extra=None) -> fits.Header:
-    """FITS TAN WCS header of a solved frame.
+                   extra=None, k1=0.0, k2=0.0, distortion_scale_px=None) -> fits.Header:
+    """FITS TAN WCS header of a solved frame (TAN-SIP with radial distortion).
 
     rotation ``[3, 3]``: camera -> J2000 (columns = camera X, Y, Z); a reflection (mirrored camera)
         is accepted and gives ``det(CD) < 0``;
@@ -199,11 +201,18 @@ def tan_wcs_header(rotation, focal_px, centre_px, width_px, height_px, *, date_o
     width_px, height_px: frame size in px (``IMAGEW``/``IMAGEH``);
     date_obs: optional observation time (ISO string, :class:`datetime.datetime` or astropy ``Time``)
         written as ``DATE-OBS``;
-    extra: optional mapping of further keywords, ``{key: value}`` or ``{key: (value, comment)}``.
+    extra: optional mapping of further keywords, ``{key: value}`` or ``{key: (value, comment)}``;
+    k1, k2: radial distortion of :mod:`mvdt_jax.distortion` (undistortion ``delta (1 + k1 rho^2 +
+        k2 rho^4)`` about the optical centre, ``rho = |delta| / distortion_scale_px``; default scale: half
+        the width, as :class:`mvdt_jax.distortion.DistortedAttitude.scale` of a fit in pixels). Both 0
+        (the default): the header is exactly the TAN header of before.
 
     Returns a header with ``CTYPE RA---TAN/DEC--TAN``, ``CUNIT deg``, ``CRVAL`` (boresight RA/Dec),
     ``CRPIX = centre + 1``, ``CD1_1..CD2_2`` (deg/px), ``RADESYS ICRS``, ``EQUINOX 2000``, ``IMAGEW``/
-    ``IMAGEH``; ``astropy.wcs.WCS(header)`` reproduces the pinhole model exactly.
+    ``IMAGEH``; ``astropy.wcs.WCS(header)`` reproduces the pinhole model exactly. With distortion,
+    ``CTYPE`` ends in ``-SIP`` and the SIP terms of :func:`sip_radial_coefficients` follow (forward
+    ``A``/``B``, exact; inverse ``AP``/``BP`` a fitted odd polynomial, its largest error over the frame in
+    a ``COMMENT``; :func:`sip_radial_inverse`); ``all_pix2world`` gives the distorted camera's rays.
     """
     r = _orthonormal(rotation)
     f = float(focal_px)
@@ -215,6 +224,18 @@ def tan_wcs_header(rotation, focal_px, centre_px, width_px, height_px, *, date_o
     w_px, h_px = int(width_px), int(height_px)
     if w_px <= 0 or h_px <= 0:
         raise ValueError(f"frame size must be positive, got {width_px} x {height_px}")
+    k1, k2 = float(k1), float(k2)
+    if not (np.isfinite(k1) and np.isfinite(k2)):
+        raise ValueError(f"k1, k2 must be finite, got {k1}, {k2}")
+    sip = None
+    if k1 != 0.0 or k2 != 0.0:
+        scale = 0.5 * w_px if distortion_scale_px is None else float(distortion_scale_px)
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"distortion_scale_px must be finite and positive, got {distortion_scale_px}")
+        corners = np.array([[0.0, 0.0], [w_px - 1.0, 0.0], [0.0, h_px - 1.0], [w_px - 1.0, h_px - 1.0]])
+        r_corner = float(np.max(np.hypot(*(corners - c).T)))
+        sip = sip_radial_coefficients(k1, k2, scale)
+        inverse, inv_order, inv_err = sip_radial_inverse(k1, k2, scale, r_corner)
 
     x_axis, y_axis, bore = r[:, 0], r[:, 1], r[:, 2]
     ra, dec = (float(v) for v in unit_to_radec(bore))
@@ -227,8 +248,12 @@ def tan_wcs_header(rotation, focal_px, centre_px, width_px, height_px, *, date_o
 
     h = fits.Header()
     h["WCSAXES"] = (2, "number of WCS axes")
-    h["CTYPE1"] = ("RA---TAN", "RA, gnomonic (TAN) projection")
-    h["CTYPE2"] = ("DEC--TAN", "Dec, gnomonic (TAN) projection")
+    if sip is None:
+        h["CTYPE1"] = ("RA---TAN", "RA, gnomonic (TAN) projection")
+        h["CTYPE2"] = ("DEC--TAN", "Dec, gnomonic (TAN) projection")
+    else:
+        h["CTYPE1"] = ("RA---TAN-SIP", "RA, gnomonic (TAN) projection + SIP distortion")
+        h["CTYPE2"] = ("DEC--TAN-SIP", "Dec, gnomonic (TAN) projection + SIP distortion")
     h["CUNIT1"] = ("deg", "unit of CRVAL1 and CD1_j")
     h["CUNIT2"] = ("deg", "unit of CRVAL2 and CD2_j")
     h["CRVAL1"] = (ra, "[deg] RA of the boresight")
@@ -255,9 +280,25 @@ def tan_wcs_header(rotation, focal_px, centre_px, width_px, height_px, *, date_o
             raise ValueError(f"date_obs {date_obs!r} is not an ISO time (e.g. 2024-05-01T22:00:00)") from exc
         h["DATE-OBS"] = (str(date_obs), "observation time (UTC)")
         h["MJD-OBS"] = (float(mjd), "[d] observation time, MJD")  # else astropy's datfix warns
+    if sip is not None:
+        order = max(p + q for p, q in sip[0])
+        for axis, terms in zip("AB", sip, strict=True):
+            h[f"{axis}_ORDER"] = (order, "SIP polynomial order, pixel -> undistorted")
+            for (p, q), value in terms.items():
+                h[f"{axis}_{p}_{q}"] = value
+        for axis, terms in zip(("AP", "BP"), inverse, strict=True):
+            h[f"{axis}_ORDER"] = (inv_order, "SIP inverse polynomial order (fitted)")
+            for (p, q), value in terms.items():
+                h[f"{axis}_{p}_{q}"] = value
     for key, value in (extra or {}).items():
         h[key] = value
-    h["COMMENT"] = "TAN WCS of a solved frame, made by mvdt-jax (pinhole model, no SIP)."
+    if sip is not None:
+        h["COMMENT"] = (f"Radial distortion k1 = {k1:.8g}, k2 = {k2:.8g} in half-widths of {scale:g} px "
+                        "(mvdt_jax.distortion).")
+        h["COMMENT"] = f"SIP inverse AP/BP: largest error {inv_err:.2g} px out to the frame corners."
+        h["COMMENT"] = "TAN-SIP WCS of a solved frame, made by mvdt-jax (pinhole model + radial distortion)."
+    else:
+        h["COMMENT"] = "TAN WCS of a solved frame, made by mvdt-jax (pinhole model, no SIP)."
     h["COMMENT"] = "Pixels: FITS 1-based convention, centre of the first pixel = (1, 1)."
     return h
 
@@ -279,6 +320,105 @@ def write_wcs(path, header, *, overwrite: bool = True) -> None:
     except (fits.VerifyError, ValueError) as exc:
         lines = [line for line in str(exc).splitlines() if line.strip()]
         raise ValueError(f"cannot write WCS file '{path}': {lines[-1] if lines else exc}") from exc
+
+
+def _radial_sip_terms(c_px) -> tuple[dict, dict]:
+    """SIP ``(A, B)`` terms ``{(p, q): value}`` of the radial polynomial ``delta sum_j c_j |delta|^(2j)``,
+    ``c_px[j - 1]`` the coefficient of ``|delta|^(2j)`` (px^-2j): ``u (u^2 + v^2)^j`` expanded binomially."""
+    a, b = {}, {}
+    for j, c in enumerate(c_px, start=1):
+        if c == 0.0:
+            continue
+        for i in range(j + 1):
+            coef = float(c) * math.comb(j, i)
+            a[(2 * i + 1, 2 * (j - i))] = a.get((2 * i + 1, 2 * (j - i)), 0.0) + coef
+            b[(2 * i, 2 * (j - i) + 1)] = b.get((2 * i, 2 * (j - i) + 1), 0.0) + coef
+    return a, b
+
+
+def sip_radial_coefficients(k1: float, k2: float, scale_px: float) -> tuple[dict, dict]:
+    """Forward SIP terms ``(A, B)``, ``{(p, q): value}``, of the radial undistortion of
+    :mod:`mvdt_jax.distortion` about ``CRPIX``: exactly ``A_3_0 = A_1_2 = B_2_1 = B_0_3 = k1 / s^2`` and
+    ``A_5_0 = A_1_4 = B_4_1 = B_0_5 = k2 / s^4``, ``A_3_2 = B_2_3 = 2 k2 / s^4`` (``s = scale_px``)."""
+    return _radial_sip_terms([k1 / scale_px**2, k2 / scale_px**4])
+
+
+def sip_radial_inverse(k1: float, k2: float, scale_px: float, r_max_px: float,
+                       tol_px: float = SIP_INVERSE_TOL_PX) -> tuple[tuple[dict, dict], int, float]:
+    """Inverse SIP terms ``((AP, BP), order, max_error_px)``: the odd radial polynomial ``delta_u (1 +
+    sum_j g_j |delta_u|^(2j))`` (``j = 1..m``) least-squares fitted to the exact inverse of the radial
+    undistortion out to the observed radius ``r_max_px`` (+5 %), ``m`` the smallest (at most 6) whose
+    largest error is below ``tol_px``. Raises ``ValueError`` when the polynomial folds within that radius
+    (no one-to-one camera)."""
+    rho_d = np.linspace(0.0, 1.05 * r_max_px / scale_px, 2001)
+    r2 = rho_d**2
+    if np.any(1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2 <= 0.0):
+        raise ValueError(f"k1 = {k1:g}, k2 = {k2:g} fold the distortion inside the frame (radius "
+                         f"{r_max_px:.0f} px, scale {scale_px:g} px)")
+    rho_u = rho_d * (1.0 + k1 * r2 + k2 * r2 * r2)
+    target = (rho_d - rho_u) * scale_px  # px: distorted minus undistorted radius
+    for m in range(1, 7):
+        cols = np.stack([rho_u ** (2 * j + 1) * scale_px for j in range(1, m + 1)], -1)
+        g, *_ = np.linalg.lstsq(cols, target, rcond=None)
+        err = float(np.max(np.abs(cols @ g - target)))
+        if err <= tol_px:
+            break
+    c_px = [gj / scale_px ** (2 * j) for j, gj in enumerate(g, start=1)]
+    return _radial_sip_terms(c_px), 2 * m + 1, err
+
+
+class RadialDistortionFit(NamedTuple):
+    """The radial part of a WCS's SIP distortion (:func:`radial_distortion_from_wcs`).
+
+    k1, k2: undistortion coefficients of :mod:`mvdt_jax.distortion` about ``CRPIX``; scale_px: their unit
+    of radius (half the width); rms_px, max_px: how far the SIP's forward displacement over the frame
+    is from that radial model (0 for a header :func:`tan_wcs_header` wrote; > 0 for a general SIP);
+    sip_max_px: the largest SIP displacement over the frame (the distortion's size).
+    """
+
+    k1: float
+    k2: float
+    scale_px: float
+    rms_px: float
+    max_px: float
+    sip_max_px: float
+
+
+def radial_distortion_from_wcs(header_or_wcs, width_px=None, height_px=None, terms: int = 2,
+                               grid: int = 25) -> RadialDistortionFit:
+    """Read a (TAN-)SIP WCS's distortion back as the radial model of :mod:`mvdt_jax.distortion`: the
+    forward ``A``/``B`` displacement on a ``grid x grid`` pixel grid over the frame, least-squares fitted by
+    ``delta (k1 rho^2 + k2 rho^4)`` (``terms`` 1 or 2) about ``CRPIX`` with ``rho`` in half-widths. Exact
+    for :func:`tan_wcs_header`'s headers; for another solver's SIP (e.g. astrometry.net's, whose
+    ``CRPIX`` need not be the optical centre) the best radial approximation, with its residual. A header
+    without SIP gives zeros."""
+    if terms not in (1, 2):
+        raise ValueError(f"terms must be 1 or 2, got {terms!r}")
+    header = header_or_wcs if isinstance(header_or_wcs, fits.Header) else None
+    if isinstance(header_or_wcs, (str, os.PathLike)):
+        header = _read_header(header_or_wcs)
+    w = _as_wcs(header if header is not None else header_or_wcs)
+    width, height = _frame_size(header, w, width_px, height_px)
+    if width <= 0 or height <= 0:
+        raise ValueError("the frame size is unknown: give width_px and height_px")
+    scale = 0.5 * width
+    if w.sip is None:
+        return RadialDistortionFit(0.0, 0.0, scale, 0.0, 0.0, 0.0)
+    gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, grid), np.linspace(0.0, height - 1.0, grid))
+    u = gx.ravel() + 1.0 - w.sip.crpix[0]  # SIP's offsets from the 1-based CRPIX
+    v = gy.ravel() + 1.0 - w.sip.crpix[1]
+
+    def poly(m):
+        p, q = np.nonzero(m)
+        return np.sum(m[p, q] * u[:, None] ** p * v[:, None] ** q, axis=1) if len(p) else np.zeros_like(u)
+    disp = np.concatenate([poly(w.sip.a), poly(w.sip.b)])
+    rho2 = (u**2 + v**2) / scale**2
+    cols = np.stack([np.concatenate([u, v]) * np.tile(rho2, 2) ** j for j in range(1, terms + 1)], -1)
+    k, *_ = np.linalg.lstsq(cols, disp, rcond=None)
+    res = np.hypot(*(cols @ k - disp).reshape(2, -1))
+    return RadialDistortionFit(float(k[0]), float(k[1]) if terms == 2 else 0.0, scale,
+                               float(np.sqrt(np.mean(res**2))), float(res.max()),
+                               float(np.hypot(*disp.reshape(2, -1)).max()))
 
 
 def camera_from_wcs(header_or_wcs, width_px=None, height_px=None) -> WcsCamera:
