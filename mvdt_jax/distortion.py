@@ -27,13 +27,19 @@ How the coefficients relate to the other models (series inversion, ``rho`` in ha
 Fit (:func:`fit_attitude_distorted_one`): the similarity start and Wahba steps of
 :func:`mvdt_jax.attitude.fit_attitude_one`, then Gauss-Newton steps on the same ray-space cost
 ``sum w |v - rotation @ d|^2`` in the rotation, the focal length, the centre (if fitted) and the
-distortion terms together. The terms are fitted only where the matched stars determine them
+distortion terms together, each step (or the fraction of it in ``STEP_FRACTIONS`` that lowers the cost
+most) taken only when it lowers the cost. The terms are fitted only where the matched stars determine them
 (:func:`distortion_terms`): enough matches (``DIST_MIN_MATCHES``, ``DIST2_MIN_MATCHES``) and enough
 radial spread (a term of ``rho^2`` is a change of focal length when every star sits at one radius:
 the weighted standard deviation of ``rho^2`` must reach ``DIST_MIN_SPREAD`` / ``DIST2_MIN_SPREAD``, and
 the outermost star ``DIST_MIN_RHO`` / ``DIST2_MIN_RHO``). Otherwise the term is 0 and
-``n_terms`` (the number of terms fitted) says so. ``ok``, ``rms_arcsec`` and ``residual_arcsec`` mean what
-they mean in :class:`mvdt_jax.attitude.Attitude` (the rays are the undistorted ones).
+``n_terms`` (the number of terms fitted) says so. Then, statistically: while the fitted mapping's
+position at the frame's corner has a standard error (from the covariance of the focal length and the
+terms, :func:`_edge_sigma`) above ``DIST_MAX_EDGE_SIGMA`` (1 px), the highest term is dropped and the
+rest refitted: with 18-22 stars of 1-2 px centroid noise (real frames), k2 is free to swing the
+corners by tens of pixels while fitting the stars no better. ``ok``, ``rms_arcsec`` and
+``residual_arcsec`` mean what they mean in :class:`mvdt_jax.attitude.Attitude` (the rays are the
+undistorted ones).
 
 The plain fit is untouched: :func:`mvdt_jax.attitude.fit_attitude_one` (what the identification kernels
 call) gives the same bits as before. :func:`mvdt_jax.attitude.camera_rays`,
@@ -48,6 +54,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .attitude import (
     ARCSEC_PER_RAD,
@@ -78,6 +85,9 @@ DIST_MIN_SPREAD = 0.03  # weighted std of rho^2 (a frame uniformly covered: ~0.3
 DIST2_MIN_SPREAD = 0.08
 DIST_MIN_RHO = 0.4  # outermost matched star, half-widths from the centre
 DIST2_MIN_RHO = 0.7
+STEP_FRACTIONS = jnp.array([1.0, 0.5, 0.25, 0.125, 0.0], jnp.float32)  # line search of each Gauss-Newton step
+DIST_MAX_EDGE_SIGMA = 1.0  # input units (px): a term leaving the edge this uncertain is dropped
+N_REFIT = 4  # Gauss-Newton iterations after each such test (a dropped term: the rest converge in 2-3)
 K_MAX = 1.0  # |k| bound of a Gauss-Newton step (k = 1: 100 % of the radius at the half-width)
 INVERT_TOL = 1e-5  # |rho (1 + k1 rho^2 + k2 rho^4) - rho_u| accepted after the Newton steps (half-widths)
 
@@ -90,7 +100,10 @@ class DistortedAttitude(NamedTuple):
     k1, k2 ``[] float32``: the undistortion coefficients (module docstring; 0 for a term not fitted);
     scale ``[]``: the unit of ``rho`` in input units (half the frame width);
     n_terms ``[] int32``: terms fitted (0, 1 or 2): fewer than asked when the matched stars do not
-        determine them (:func:`distortion_terms`).
+        determine them (:func:`distortion_terms`, then ``DIST_MAX_EDGE_SIGMA``);
+    edge_sigma ``[]``: standard error (input units) of the final mapping's radial position at the frame's
+        corner (or the outermost star, if further), from the covariance of the focal length and the
+        terms; -1 where it cannot be computed (a singular system).
 
     A batch has a leading ``[B]`` axis on every field.
     """
@@ -113,6 +126,7 @@ class DistortedAttitude(NamedTuple):
     k2: jax.Array
     scale: jax.Array
     n_terms: jax.Array
+    edge_sigma: jax.Array
 
     @property
     def pinhole(self) -> Attitude:
@@ -196,10 +210,9 @@ def _rays_distorted(qn, cn, fn, k, a):
     return d, nn, p, rho2, fac
 
 
-def _gn_step_distorted(rot, qn, vn, w, cn, fn, k, a, free):
-    """One Gauss-Newton step of ``sum w |rot^T v - d(f, c, k)|^2`` in (omega [3], f, cx, cy, k1, k2), with
-    ``rot <- rot exp([omega]x)``; ``free [8]`` masks the parameters. Jacobi-scaled normal matrix, a
-    singular system gives a zero step (as :func:`mvdt_jax.attitude._gn_step`)."""
+def _normal_equations(rot, qn, vn, w, cn, fn, k, a):
+    """Gauss-Newton normal matrix ``h [8, 8]`` and gradient ``g [8]`` of ``sum w |rot^T v - d(f, c, k)|^2``
+    in (omega [3], f, cx, cy, k1, k2), ``rot <- rot exp([omega]x)`` (normalised units)."""
     u = _mat3_apply(vn, rot)
     d, nn, p, rho2, fac = _rays_distorted(qn, cn, fn, k, a)
     e = u - d
@@ -228,14 +241,52 @@ def _gn_step_distorted(rot, qn, vn, w, cn, fn, k, a, free):
     wj = jac * w[None, :, None]
     h = jnp.sum(wj[:, None] * jac[None], axis=(2, 3))
     g = jnp.sum(wj * e[None], axis=(1, 2))
+    return h, g
+
+
+def _masked_inverse_scaled(h, free):
+    """``(inv, scale)``: the inverse of the Jacobi-scaled ``h`` restricted to the ``free`` parameters (frozen
+    rows and columns the identity), and the scale: ``h^-1`` on the free block is ``scale inv scale``."""
     scale = jax.lax.rsqrt(jnp.maximum(jnp.diagonal(h), 1e-30))
     hs = h * scale[:, None] * scale[None, :]
-    hs = hs * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
+    return hs * free[:, None] * free[None, :] + jnp.diag(1.0 - free), scale
+
+
+def _gn_step_distorted(rot, qn, vn, w, cn, fn, k, a, free):
+    """One Gauss-Newton step in (omega [3], f, cx, cy, k1, k2); ``free [8]`` masks the parameters.
+    Jacobi-scaled normal matrix, a singular system gives a zero step (as
+    :func:`mvdt_jax.attitude._gn_step`)."""
+    h, g = _normal_equations(rot, qn, vn, w, cn, fn, k, a)
+    hs, scale = _masked_inverse_scaled(h, free)
     delta = -scale * jnp.linalg.solve(hs, g * scale * free)
     return jnp.where(jnp.all(jnp.isfinite(delta)), delta, jnp.zeros_like(delta))
 
 
-def fit_attitude_distorted_one(xy, v, w, *, width, centre_xy=None, fit_centre: bool = False,
+def _edge_sigma(carry, qn, vn, w, a, free, f0, rho_ref):
+    """Standard error (input units) of the fitted camera's radial mapping at ``rho_ref`` half-widths from
+    the centre: the angle of the ray of an observed point there, propagated from the covariance of (f, k1,
+    k2) (``sigma^2 (J^T W J)^-1``, ``sigma^2`` the ray cost per degree of freedom, two per star), times
+    the focal length's px per radian there. What a term the stars do not determine costs at the edge."""
+    rot, cn, fn, k = carry
+    h, _ = _normal_equations(rot, qn, vn, w, cn, fn, k, a)
+    e = _mat3_apply(vn, rot) - _rays_distorted(qn, cn, fn, k, a)[0]
+    dof = 2.0 * jnp.sum((w > 0).astype(w.dtype)) - jnp.sum(free)
+    sigma2 = _safe_div(jnp.sum(w * jnp.sum(e * e, -1)), jnp.maximum(dof, 1.0))
+    hs, scale = _masked_inverse_scaled(h, free)
+    cov = sigma2 * scale[:, None] * jnp.linalg.inv(hs) * scale[None, :] * free[:, None] * free[None, :]
+    r = rho_ref / a  # normalised offset of the point
+    rho2 = rho_ref * rho_ref
+    r_u = r * _radial_factor(rho2, k[0], k[1])
+    den = r_u * r_u + fn * fn
+    zero = jnp.zeros((), qn.dtype)
+    grad = jnp.stack([zero, zero, zero, -r_u / den, zero, zero, fn / den * r * rho2,
+                      fn / den * r * rho2 * rho2])
+    var = jnp.sum(grad[:, None] * cov * grad[None, :])
+    sig = jnp.sqrt(jnp.maximum(var, 0.0)) * f0 * den / fn  # d(r)/d(theta) = f (1 + tan^2 theta)
+    return jnp.where(jnp.isfinite(sig), sig, jnp.inf)
+
+
+def fit_attitude_distorted_one(xy, v, w, *, width, height=None, centre_xy=None, fit_centre: bool = False,
                                terms: int = 1, n_iter: int | None = None, min_matches: int = MIN_MATCHES,
                                min_aspect: float = MIN_ASPECT,
                                centre_min_matches: int = 4) -> DistortedAttitude:
@@ -247,8 +298,11 @@ def fit_attitude_distorted_one(xy, v, w, *, width, centre_xy=None, fit_centre: b
             centre_min_matches: as :func:`mvdt_jax.attitude.fit_attitude_one`;
         width: frame width in input units (scalar, required): ``scale = width / 2`` is the unit of ``rho``,
             and ``fov_deg`` is across it;
-        terms: radial terms to fit (static): 1 (k1) or 2 (k1, k2); fewer where :func:`distortion_terms`
-            says the stars do not determine them (``n_terms``);
+        height: frame height (scalar; None: a square frame): the corners, ``hypot(width, height) / width``
+            half-widths from the centre, are where ``edge_sigma`` is evaluated (or the outermost star,
+            if further): a term must be determined out to where catalog stars will be projected;
+        terms: radial terms to fit (static): 1 (k1) or 2 (k1, k2); fewer where the stars do not
+            determine them (``n_terms``; module docstring);
         n_iter: iterations (static; ``None``: ``N_ITER_DISTORTION``).
     Returns:
         :class:`DistortedAttitude`.
@@ -290,34 +344,69 @@ def fit_attitude_distorted_one(xy, v, w, *, width, centre_xy=None, fit_centre: b
     qn = (xy - c0) / f0
     a = _safe_div(f0, scale)
 
-    # 2. which terms the stars determine (radii about the starting centre), and the free parameters
-    n_terms = distortion_terms(a * a * jnp.sum(qn * qn, -1), w, terms)
+    # 2. which terms the geometry of the stars determines (radii about the starting centre)
+    rho2_start = a * a * jnp.sum(qn * qn, -1)
+    n_terms = distortion_terms(rho2_start, w, terms)
+    corner = jnp.sqrt(2.0) if height is None else jnp.hypot(width, jnp.asarray(height, dt)) / width
+    rho_ref = jnp.maximum(jnp.sqrt(jnp.max(jnp.where(used, rho2_start, 0.0))), corner)
     centre_free = 1.0 if fit_centre else 0.0
     if fit_centre:
         centre_free = jnp.where(n_used >= centre_min_matches, 1.0, 0.0)
-    free = jnp.stack([jnp.ones((), dt)] * 4 + [jnp.asarray(centre_free, dt)] * 2
-                     + [(n_terms >= 1).astype(dt), (n_terms >= 2).astype(dt)])
 
-    def body(wahba, carry):
+    def free_of(n_terms):
+        return jnp.stack([jnp.ones((), dt)] * 4 + [jnp.asarray(centre_free, dt)] * 2
+                         + [(n_terms >= 1).astype(dt), (n_terms >= 2).astype(dt)])
+
+    free = free_of(n_terms)
+
+    def take(carry, delta, free):
         rot, cn, fn, k = carry
-        if wahba:
-            rot = wahba_svd(vn, _rays_distorted(qn, cn, fn, k, a)[0], w)
-        delta = _gn_step_distorted(rot, qn, vn, w, cn, fn, k, a, free)
         rot = _orthonormalise(_mat3_apply(rot, _rotvec_to_matrix(delta[:3])))
         fn = jnp.clip(fn + delta[3], 0.5, 2.0)
         cn = jnp.clip(cn + delta[4:6], -1.0, 1.0)
         k = jnp.clip(k + delta[6:8], -K_MAX, K_MAX) * free[6:8]
         return rot, cn, fn, k
 
+    def cost(carry):
+        rot, cn, fn, k = carry
+        e = _mat3_apply(vn, rot) - _rays_distorted(qn, cn, fn, k, a)[0]
+        return jnp.sum(w * jnp.sum(e * e, -1))
+
+    def body(wahba, carry, free):
+        rot, cn, fn, k = carry
+        if wahba:
+            rot = wahba_svd(vn, _rays_distorted(qn, cn, fn, k, a)[0], w)
+        carry = (rot, cn, fn, k)
+        delta = _gn_step_distorted(rot, qn, vn, w, cn, fn, k, a, free)
+        # the step, or a fraction of it, whichever lowers the cost most (0: none does): with a free centre
+        # on a narrow field the system is nearly singular (a centre shift is nearly a turn) and a full
+        # step can overshoot along that direction, which the pinhole fit's clips alone do not stop
+        trials = jax.vmap(lambda f: take(carry, f * delta, free))(STEP_FRACTIONS)
+        best = jnp.argmin(jax.vmap(cost)(trials))
+        return jax.tree_util.tree_map(lambda t: t[best], trials)
+
     carry = (jnp.eye(3, dtype=dt), jnp.zeros(2, dt), jnp.ones((), dt), jnp.zeros(2, dt))
     n_wahba = min(N_WAHBA, n_iter)
-    carry = jax.lax.fori_loop(0, n_wahba, lambda _, c: body(True, c), carry)
-    rot, cn, fn, k = jax.lax.fori_loop(n_wahba, n_iter, lambda _, c: body(False, c), carry)
+    carry = jax.lax.fori_loop(0, n_wahba, lambda _, c: body(True, c, free), carry)
+    carry = jax.lax.fori_loop(n_wahba, n_iter, lambda _, c: body(False, c, free), carry)
     if n_iter == 0:
-        rot = wahba_svd(vn, _rays_distorted(qn, cn, fn, k, a)[0], w)
+        rot, cn, fn, k = carry
+        carry = (wahba_svd(vn, _rays_distorted(qn, cn, fn, k, a)[0], w), cn, fn, k)
+    # 3. statistics: the highest term is dropped (and the rest refitted) while the stars leave the edge of
+    # the mapping uncertain by more than DIST_MAX_EDGE_SIGMA (a noisy k2 can swing the corners by tens of
+    # pixels while it fits the stars no worse)
+    for _ in range(terms):
+        sig = _edge_sigma(carry, qn, vn, w, a, free, f0, rho_ref)
+        n_terms = jnp.where((n_terms > 0) & (sig > DIST_MAX_EDGE_SIGMA), n_terms - 1, n_terms)
+        free = free_of(n_terms)
+        rot, cn, fn, k = carry
+        carry = jax.lax.fori_loop(0, N_REFIT, partial(lambda fr, _, c: body(False, c, fr), free),
+                                  (rot, cn, fn, k * free[6:8]))
+    edge_sigma = _edge_sigma(carry, qn, vn, w, a, free, f0, rho_ref)
+    rot, cn, fn, k = carry
     d = _rays_distorted(qn, cn, fn, k, a)[0]
 
-    # 3. outputs (as fit_attitude_one's)
+    # 4. outputs (as fit_attitude_one's)
     focal = fn * f0
     centre = c0 + cn * f0
     s = d @ rot.T
@@ -350,21 +439,22 @@ def fit_attitude_distorted_one(xy, v, w, *, width, centre_xy=None, fit_centre: b
         rms_arcsec=clean(rms, 0.0), n_used=n_used, ok=ok,
         k1=clean(k[0], 0.0), k2=clean(k[1], 0.0), scale=jnp.where(jnp.isfinite(scale), scale, 0.0),
         n_terms=jnp.where(finite, n_terms, 0).astype(jnp.int32),
+        edge_sigma=clean(jnp.where(jnp.isfinite(edge_sigma), edge_sigma, -1.0), -1.0),
     )
 
 
 @partial(jax.jit, static_argnames=("fit_centre", "terms", "n_iter", "min_matches", "min_aspect"))
-def _fit_batch(xy, v, w, width, centre_xy, fit_centre, terms, n_iter, min_matches, min_aspect):
-    def one(x, vv, ww, wd, c):
-        return fit_attitude_distorted_one(x, vv, ww, width=wd, centre_xy=c, fit_centre=fit_centre,
+def _fit_batch(xy, v, w, width, height, centre_xy, fit_centre, terms, n_iter, min_matches, min_aspect):
+    def one(x, vv, ww, wd, ht, c):
+        return fit_attitude_distorted_one(x, vv, ww, width=wd, height=ht, centre_xy=c, fit_centre=fit_centre,
                                           terms=terms, n_iter=n_iter, min_matches=min_matches,
                                           min_aspect=min_aspect)
 
-    return jax.vmap(one)(xy, v, w, width, centre_xy)
+    return jax.vmap(one)(xy, v, w, width, height, centre_xy)
 
 
-def fit_attitude_distorted(xy, v, w, width, centre_xy=None, *, fit_centre: bool = False, terms: int = 1,
-                           n_iter: int = N_ITER_DISTORTION, min_matches: int = MIN_MATCHES,
+def fit_attitude_distorted(xy, v, w, width, centre_xy=None, *, height=None, fit_centre: bool = False,
+                           terms: int = 1, n_iter: int = N_ITER_DISTORTION, min_matches: int = MIN_MATCHES,
                            min_aspect: float = MIN_ASPECT) -> DistortedAttitude:
     """Batched, jit-compiled :func:`fit_attitude_distorted_one` (one compilation per shape and static option).
 
@@ -372,12 +462,15 @@ def fit_attitude_distorted(xy, v, w, width, centre_xy=None, *, fit_centre: bool 
         xy ``[B, N, 2]`` (or one map ``[N, 2]``), v ``[B, N, 3]``, w ``[B, N]``: as
             :func:`mvdt_jax.attitude.fit_attitude`;
         width: a scalar or ``[B]``: frame width (input units), required (the distortion's scale);
-        centre_xy: None, ``[2]`` or ``[B, 2]``; terms: 1 or 2.
+        centre_xy: None, ``[2]`` or ``[B, 2]``; height: None (square frames), a scalar or ``[B]``;
+        terms: 1 or 2.
     Returns:
         :class:`DistortedAttitude` with a leading ``[B]`` axis (none for a single ``[N, 2]`` map).
     """
     if terms not in (1, 2):
         raise ValueError(f"terms must be 1 or 2, got {terms!r}")
+    if width is None:
+        raise ValueError("width (the frame width, input units) is required: it sets the distortion's scale")
     xy = jnp.asarray(xy, jnp.float32)
     single = xy.ndim == 2
     if single:
@@ -385,14 +478,16 @@ def fit_attitude_distorted(xy, v, w, width, centre_xy=None, *, fit_centre: bool 
     if xy.ndim != 3 or xy.shape[-1] != 2:
         raise ValueError(f"xy must be [N, 2] or [B, N, 2], got {xy.shape}")
     b, n = xy.shape[:2]
+    if np.size(v) != b * n * 3 or np.size(w) != b * n:
+        raise ValueError(f"v and w must be [B, N, 3] and [B, N] for xy {tuple(xy.shape)}, got {np.shape(v)} "
+                         f"and {np.shape(w)}")
     v = jnp.asarray(v, jnp.float32).reshape(b, n, 3)
     w = jnp.asarray(w).astype(jnp.float32).reshape(b, n)
-    if width is None:
-        raise ValueError("width (the frame width, input units) is required: it sets the distortion's scale")
     width = jnp.broadcast_to(jnp.asarray(width, jnp.float32), (b,))
+    height = None if height is None else jnp.broadcast_to(jnp.asarray(height, jnp.float32), (b,))
     centre_xy = None if centre_xy is None else jnp.broadcast_to(jnp.asarray(centre_xy, jnp.float32), (b, 2))
-    att = _fit_batch(xy, v, w, width, centre_xy, bool(fit_centre), int(terms), int(n_iter), int(min_matches),
-                     float(min_aspect))
+    att = _fit_batch(xy, v, w, width, height, centre_xy, bool(fit_centre), int(terms), int(n_iter),
+                     int(min_matches), float(min_aspect))
     return jax.tree_util.tree_map(lambda x: x[0], att) if single else att
 
 

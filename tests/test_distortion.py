@@ -88,7 +88,7 @@ def test_recovers_k1_k2_at_the_noise_level(k1, k2):
         xy, v, rot, _ = frame(k1, k2, noise=noise, seed=seed)
         xyp, vp, w = pad(xy, v)
         plain = fit_attitude(xyp, vp, w, width=W, centre_xy=C)
-        att = fit_attitude_distorted(xyp, vp, w, W, C, terms=2)
+        att = fit_attitude_distorted(xyp, vp, w, W, C, height=H, terms=2)
         assert bool(att.ok) and int(att.n_terms) == 2
         assert abs(float(att.k1) - k1) < 0.004 and abs(float(att.k2) - k2) < 0.004
         assert rms_px(att) < 1.25 * noise * np.sqrt(2)  # 2-d noise rms: 0.28 px
@@ -104,12 +104,13 @@ def test_simulator_k1_is_minus_ours():
     """The simulator's forward r_d = r_u (1 + k1_sim rho_u^2) is our k1 = -k1_sim, k2 ~ 3 k1_sim^2."""
     for sim_k1 in (-0.03, 0.02):
         xy, v, _, _ = frame(sim_k1=sim_k1, noise=0.0, seed=4, n=N_PAD)
-        att = fit_attitude_distorted(*pad(xy, v), W, C, terms=2)
+        att = fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=2)
         assert abs(float(att.k1) + sim_k1) < 0.1 * abs(sim_k1)
         assert abs(float(att.k2) - 3 * sim_k1**2) < 0.3 * 3 * sim_k1**2 + 2e-4
         assert rms_px(att) < 0.05  # the omitted rho^6 term: hundredths of a pixel
 
 
+@pytest.mark.slow  # compile-bound (a batch shape of its own)
 def test_camera_sim_frames_with_k1():
     """Frames of mvdt_jax.camera_sim with k1 = -0.03 (optical axis at (W/2, H/2)): k1 = +0.03 back."""
     cat = mj.load_catalog("hipparcos", mag_limit=6.0)
@@ -122,7 +123,7 @@ def test_camera_sim_frames_with_k1():
     idx = cat.index_of(np.maximum(truth, 0))
     use = np.asarray(maps.valid) & (truth >= 0) & (idx >= 0)
     v = np.where(use[..., None], cat.unit_vectors[np.maximum(idx, 0)], 0.0)
-    att = fit_attitude_distorted(xy, v, use, W, (W / 2, H / 2), terms=2)
+    att = fit_attitude_distorted(xy, v, use, W, (W / 2, H / 2), height=H, terms=2)
     plain = fit_attitude(xy, v, use, width=W, centre_xy=(W / 2, H / 2))
     good = np.asarray(att.n_terms) == 2
     assert good.sum() >= 3
@@ -137,7 +138,7 @@ def test_zero_distortion_gives_the_plain_fit():
     xy, v, w = pad(xy, v)
     for fit_centre in (False, True):
         plain = fit_attitude(xy, v, w, width=W, centre_xy=C, fit_centre=fit_centre)
-        att = fit_attitude_distorted(xy, v, w, W, C, fit_centre=fit_centre, terms=1)
+        att = fit_attitude_distorted(xy, v, w, W, C, height=H, fit_centre=fit_centre, terms=1)
         assert abs(float(att.k1)) < 0.002 and float(att.k2) == 0.0
         assert np.degrees(np.arccos(np.clip((np.trace(np.asarray(att.rotation).T @ np.asarray(plain.rotation))
                                              - 1) / 2, -1, 1))) * 3600 < 3.0
@@ -150,43 +151,68 @@ def test_zero_distortion_gives_the_plain_fit():
 def test_guard_leaves_undetermined_terms_at_zero():
     # too few stars: no term, and the fit is the pinhole fit
     xy, v, _, _ = frame(0.05, n=DIST_MIN_MATCHES - 1, noise=0.0, seed=1)
-    att = fit_attitude_distorted(*pad(xy, v), W, C, terms=2)
+    att = fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=2)
     plain = fit_attitude(*pad(xy, v), width=W, centre_xy=C)
     assert int(att.n_terms) == 0 and float(att.k1) == 0.0 and float(att.k2) == 0.0
     assert abs(float(att.focal) / float(plain.focal) - 1) < 1e-5 and bool(att.ok)
     # enough stars but all near the centre (no radial lever arm)
     xy, v, _, _ = frame(0.05, n=40, xy=C + np.random.default_rng(0).uniform(-60, 60, (40, 2)))
-    assert int(fit_attitude_distorted(*pad(xy, v), W, C, terms=2).n_terms) == 0
+    assert int(fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=2).n_terms) == 0
     # all at one radius: k1 would be a change of focal length
     ang = np.linspace(0, 2 * np.pi, 30, endpoint=False)
     xy, v, _, _ = frame(0.05, xy=C + 250 * np.stack([np.cos(ang), np.sin(ang)], -1))
-    assert int(fit_attitude_distorted(*pad(xy, v), W, C, terms=1).n_terms) == 0
+    assert int(fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=1).n_terms) == 0
     # 10 spread stars determine k1 but not k2
     xy, v, _, _ = frame(0.05, n=10, seed=2)
-    att = fit_attitude_distorted(*pad(xy, v), W, C, terms=2)
+    att = fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=2)
     assert int(att.n_terms) == 1 and float(att.k2) == 0.0 and abs(float(att.k1) - 0.05) < 1e-3
 
 
+@pytest.mark.slow  # compile-bound (a batch shape of its own)
+def test_edge_sigma_is_the_scatter_of_the_edge_and_drops_undetermined_terms():
+    """edge_sigma against a Monte Carlo of the noise; a term the stars leave uncertain at the edge goes."""
+    xy0, v, _, _ = frame(0.03, -0.005, n=40, seed=8)
+    rr = max(np.hypot(*(xy0 - C).T).max() / S, np.hypot(W, H) / W)  # edge_sigma's radius: the corner
+    v_edge = frame(0.03, -0.005, seed=8, xy=np.array([[C[0] + S * rr, C[1]]]))[1]
+    b = 128
+    xy = xy0[None] + np.random.default_rng(1).normal(0, 0.25, (b, 40, 2))
+    xyp, vp, w = (np.stack(a) for a in zip(*(pad(x, v) for x in xy), strict=True))
+    att = fit_attitude_distorted(xyp, vp, w, W, C, height=H, terms=2)
+    assert np.all(np.asarray(att.n_terms) == 2)
+    x = np.asarray(project_catalog_distorted(att, np.broadcast_to(v_edge, (b, 1, 3)))[0])[:, 0, 0]
+    assert 0.7 < np.mean(np.asarray(att.edge_sigma)) / np.std(x) < 1.4
+    # 14 stars with 2 px of noise: k2 would swing the edge by more than a pixel, so it is not kept
+    xy, v, _, _ = frame(0.03, -0.005, n=14, noise=2.0, seed=9)
+    att = fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=2)
+    assert int(att.n_terms) < 2 and float(att.k2) == 0.0
+    assert float(att.edge_sigma) <= 1.0 or int(att.n_terms) == 0
+
+
 def test_degenerate_inputs_are_finite_and_not_ok():
-    z = np.zeros((20, 2))
-    att = fit_attitude_distorted(z, np.zeros((20, 3)), np.zeros(20), W, C, terms=2, fit_centre=True)
+    z = np.zeros((N_PAD, 2))
+    att = fit_attitude_distorted(z, np.zeros((N_PAD, 3)), np.zeros(N_PAD), W, C, height=H, terms=2,
+                                 fit_centre=True)
     leaves = jax.tree_util.tree_leaves(att)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in leaves) and not bool(att.ok)
     with pytest.raises(ValueError, match="terms must be 1 or 2"):
-        fit_attitude_distorted(z, np.zeros((20, 3)), np.zeros(20), W, C, terms=3)
+        fit_attitude_distorted(z, np.zeros((20, 3)), np.zeros(20), W, C, height=H, terms=3)
     with pytest.raises(ValueError, match="width"):
-        fit_attitude_distorted(z, np.zeros((20, 3)), np.zeros(20), None, C)
+        fit_attitude_distorted(z, np.zeros((N_PAD, 3)), np.zeros(N_PAD), None, C)
+    with pytest.raises(ValueError, match="v and w must be"):
+        fit_attitude_distorted(z, np.zeros((20, 3)), np.zeros(20), W, C)
 
 
 def test_batched_equals_one_map_in_user_jit_vmap():
     maps = [pad(*frame(0.03, -0.005, noise=0.2, seed=s)[:2]) for s in range(3)]
     xy, v, w = (np.stack([m[i] for m in maps]) for i in range(3))
-    batch = fit_attitude_distorted(xy, v, w, W, C, terms=2)
+    batch = fit_attitude_distorted(xy, v, w, W, C, height=H, terms=2)
 
     @jax.jit
     def user(xy, v, w):
-        return jax.vmap(lambda a, b, c: fit_attitude_distorted_one(a, b, c, width=W, centre_xy=C, terms=2))(
-            xy, v, w)
+        def one(a, b, c):
+            return fit_attitude_distorted_one(a, b, c, width=W, height=H, centre_xy=C, terms=2)
+
+        return jax.vmap(one)(xy, v, w)
 
     mine = user(xy, v, w)
     assert mine.k1.shape == (3,) and mine.rotation.shape == (3, 3, 3) and mine.n_terms.dtype == np.int32
@@ -204,7 +230,7 @@ def test_batched_equals_one_map_in_user_jit_vmap():
 
 def test_forward_and_inverse_projection():
     xy, v, _, _ = frame(0.06, 0.008, n=50, noise=0.0, seed=3)
-    att = fit_attitude_distorted(*pad(xy, v), W, C, terms=2)
+    att = fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=2)
     assert isinstance(att, DistortedAttitude)
     pxy, ok = project_catalog_distorted(att, v)
     assert np.all(np.asarray(ok))
@@ -249,7 +275,7 @@ def _grid():
 @pytest.mark.parametrize("terms", [1, 2])
 def test_sip_header_reproduces_the_distorted_camera(tmp_path, terms):
     xy, v, _, _ = frame(0.05, -0.008 if terms == 2 else 0.0, noise=0.1, seed=5)
-    att = fit_attitude_distorted(*pad(xy, v), W, C, terms=terms, fit_centre=True)
+    att = fit_attitude_distorted(*pad(xy, v), W, C, height=H, terms=terms, fit_centre=True)
     h = tan_wcs_header(np.asarray(att.rotation, np.float64), float(att.focal),
                        np.asarray(att.centre_xy, np.float64), W, H, k1=float(att.k1), k2=float(att.k2))
     assert h["CTYPE1"] == "RA---TAN-SIP" and h["CTYPE2"] == "DEC--TAN-SIP"
