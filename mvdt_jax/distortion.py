@@ -85,8 +85,8 @@ DIST_MIN_SPREAD = 0.03  # weighted std of rho^2 (a frame uniformly covered: ~0.3
 DIST2_MIN_SPREAD = 0.08
 DIST_MIN_RHO = 0.4  # outermost matched star, half-widths from the centre
 DIST2_MIN_RHO = 0.7
-STEP_FRACTIONS = jnp.array([1.0, 0.5, 0.25, 0.125, 0.0], jnp.float32)  # line search of each Gauss-Newton step
-DIST_MAX_EDGE_SIGMA = 1.0  # input units (px): a term leaving the edge this uncertain is dropped
+STEP_FRACTIONS = (1.0, 0.5, 0.25, 0.125, 0.0)  # the line search of each Gauss-Newton step
+DIST_MAX_EDGE_SIGMA = 1.0  # input units (px): a term leaving the frame's corner this uncertain is dropped
 N_REFIT = 4  # Gauss-Newton iterations after each such test (a dropped term: the rest converge in 2-3)
 K_MAX = 1.0  # |k| bound of a Gauss-Newton step (k = 1: 100 % of the radius at the half-width)
 INVERT_TOL = 1e-5  # |rho (1 + k1 rho^2 + k2 rho^4) - rho_u| accepted after the Newton steps (half-widths)
@@ -381,7 +381,7 @@ def fit_attitude_distorted_one(xy, v, w, *, width, height=None, centre_xy=None, 
         # the step, or a fraction of it, whichever lowers the cost most (0: none does): with a free centre
         # on a narrow field the system is nearly singular (a centre shift is nearly a turn) and a full
         # step can overshoot along that direction, which the pinhole fit's clips alone do not stop
-        trials = jax.vmap(lambda f: take(carry, f * delta, free))(STEP_FRACTIONS)
+        trials = jax.vmap(lambda f: take(carry, f * delta, free))(jnp.asarray(STEP_FRACTIONS, dt))
         best = jnp.argmin(jax.vmap(cost)(trials))
         return jax.tree_util.tree_map(lambda t: t[best], trials)
 

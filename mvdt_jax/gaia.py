@@ -19,20 +19,28 @@ its proper motion, as :func:`mvdt_jax.catalog.load_hipparcos` does):
 
 1. a ``-HIP`` row is that HIP star;
 2. every other Hipparcos star and Gaia row: mutual nearest neighbours within ``MATCH_RADIUS_ARCSEC``
-   (1") are the same star (measured: 109,725 pairs; a random 1' shift of the Hipparcos positions
-   gives a handful of chance pairs, see ``docs/ALGORITHM.md``);
+   (1") are the same star (measured: 109,725 pairs; the Hipparcos positions moved 60" in random
+   directions give 2 chance pairs, ``experiments/gaia_depths.py``);
 3. of the stars still unmatched, mutual nearest neighbours within ``BINARY_RADIUS_ARCSEC`` (3") whose
    V agree within ``BINARY_MAX_DV_MAG`` (0.75 mag) are the same star: mostly binaries whose
-   Hipparcos photocentre and Gaia position differ by 1-3" (70 pairs).
+   Hipparcos photocentre and Gaia position differ by 1-3" (83 pairs; 7 chance pairs within 3" before
+   the magnitude test);
+4. a Hipparcos star still unmatched with no file star within ``SUPPLEMENT_RADIUS_ARCSEC`` (10") as bright
+   as its V + ``SUPPLEMENT_DV_MAG`` (1 mag) is missing from the file and is added from hip2 (269 stars,
+   all V <= 10: e.g. theta Aur, V 2.6, and alpha Her, V 2.7, whose nearest file stars are fainter
+   companions). 14 Hipparcos stars to V = 9 remain without their HIP id (a file star within a magnitude
+   and 10" -- mostly a resolved component -- stands for them).
 
-Every match is one-to-one. Ids (int32, positive, unique and the same at every depth): the **HIP
-number** for a matched star, else ``GAIA_ID_OFFSET + row`` (1,000,000 + the star's 0-based row in the
-file; every HIP number is below 120,500). The Gaia ``source_id`` of each star stays in
-``Catalog.info["gaia_source_id"]`` (int64; the file's negative ``-HIP`` for the gap-filled rows).
+Every match is one-to-one. Ids (int64 values that fit int32: positive, unique and the same at every
+depth): the **HIP number** for a matched or added star, else ``GAIA_ID_OFFSET + row`` (1,000,000 + the
+star's 0-based row in the file; every HIP number is below 120,500). The Gaia ``source_id`` of each star
+stays in ``Catalog.info["gaia_source_id"]`` (int64; negative, ``-HIP``, for the gap-filled and added
+stars, which have no Gaia source).
 
 Positions at ``epoch_yr`` (default 2000.0, that of ``load_hipparcos``): a matched Gaia row is its Gaia
 position moved with the Hipparcos proper motion from 2016.0 (linear on the tangent plane, as
-``load_hipparcos``); a ``-HIP`` row is the Hipparcos position (``load_hipparcos``'s, to rounding); a
+``load_hipparcos``); a ``-HIP`` row and an added star are at the Hipparcos position (``load_hipparcos``'s,
+to rounding); a
 Gaia-only star stays at its 2016.0 position (the file has no proper motion): for Hipparcos stars of
 V 8-9, 16 yr of proper motion is 0.32" at the median, 1.4" at the 90th and 5.1" at the 99th
 percentile (measured), a fraction of a pixel for the project's cameras (>= 15"/px).
