@@ -215,6 +215,9 @@ class Solver:
         retry_budget_s: with an automatic depth, how long frames left unidentified may be tried again at
             other depths (seconds after the first attempt; a new depth builds, or loads, its database and
             compiles the identifier for its shapes, unless XLA's persistent cache has them).
+        refine: fit the camera with radial distortion to the identified stars and label every point
+            again against the catalog stars it puts in the frame (:mod:`mvdt_jax.refine`; not for
+            faithful mode, which stays the paper's).
         use_brightness: where the frames carry a measured flux, also judge a solution by how well the
             points' brightness orders as their stars' magnitudes (:func:`brightness_probability`): the
             chance test accepts it when either test, or both together, rule out chance.
@@ -228,7 +231,8 @@ class Solver:
     def __init__(self, camera: Camera, *, identifier: Identifier | None = None, mode: str = "improved",
                  lam: int | None = None, catalog: str = "hipparcos", mag_limit=None, seed: int = 0,
                  capacity: int | None = None, database_cache="auto", retry_budget_s: float = RETRY_BUDGET_S,
-                 fov_range_deg=None, use_brightness: bool = True, _fov_known: bool = True):
+                 fov_range_deg=None, use_brightness: bool = True, refine: bool = True,
+                 _fov_known: bool = True):
         if not isinstance(camera, Camera):
             raise FrameError(f"camera must be a mvdt_jax.Camera, got {type(camera).__name__}")
         if not camera.has_frame:
@@ -241,6 +245,7 @@ class Solver:
             raise FrameError("give the camera's FOV or a range to search, not both")
         self._fov_known = bool(_fov_known)
         self.use_brightness = bool(use_brightness)
+        self.refine = bool(refine)
         self._bands: dict = {}
         if capacity is not None and (isinstance(capacity, bool) or not isinstance(capacity, int)
                                      or capacity < MIN_POINTS):
@@ -356,7 +361,7 @@ class Solver:
                                       catalog=self.catalog, mag_limit=self.mag_limit, seed=self.seed,
                                       capacity=self.capacity, database_cache=self.database_cache,
                                       retry_budget_s=self.retry_budget_s, use_brightness=self.use_brightness,
-                                      _fov_known=False)
+                                      refine=self.refine, _fov_known=False)
         return self._bands[fov]
 
     def _solve_at(self, frames: list, depth, depth_rule: str, alpha: float) -> list[FrameSolution]:
@@ -380,9 +385,11 @@ class Solver:
         sol = solve(ident, db, xy, valid, camera=told, flux=flux, key=self.seed)
         sol = jax.device_get(sol._replace(detail=None))
         cams = frame_cameras(sol, xy, valid, cat, self.camera, fit=self.identifier.family != "mvdt")
-        elapsed = time.perf_counter() - t0
         mode, lam = _describe(self.identifier)
         rejects = not (self.identifier.family == "mvdt" and mode == "faithful")
+        if self.refine and rejects:  # faithful mode stays the paper's: its labels as they are
+            cams = self._refined(cams, xy, valid, cat)
+        elapsed = time.perf_counter() - t0
         context = dict(camera=self.camera, cat=cat, catalog=self.catalog, depth=depth, depth_rule=depth_rule,
                        mode=mode, lam=lam, rejects_chance=rejects, time_s=elapsed / b,
                        fov_known=self._fov_known, use_brightness=self.use_brightness,
@@ -394,6 +401,22 @@ class Solver:
             att, rays, labels, mirrored = (c[i] for c in cams)
             out.append(_frame_solution(f, labels[:n], att, rays[:n], row, mirrored, **context))
         return out
+
+    def _refined(self, cams, xy, valid, cat):
+        """``cams`` (:func:`frame_cameras`) after :func:`mvdt_jax.refine.refine_frames`: the camera with
+        radial distortion, the labels again against the catalog stars it puts in the frame, the rays."""
+        from .refine import refine_frames
+
+        atts, _, labels, mirrored = cams
+        flip = np.where(mirrored[:, None], MIRROR_FLIP[None, :], 1.0).astype(np.float32)
+        xy_fit = xy * flip[:, None, :]
+        centre = self.camera.centre
+        centre = None if centre is None else np.asarray(centre, np.float32)[None, :] * flip
+        att, labels, rays = refine_frames(xy_fit, valid, labels, cat, width=self.camera.width_px,
+                                          height=self.camera.height, centre=centre,
+                                          fit_centre=centre is None)
+        atts = [jax.tree_util.tree_map(lambda a, i=i: a[i], att) for i in range(len(labels))]
+        return atts, rays, labels, mirrored
 
     def _trim(self, frame: Frame) -> Frame:
         n = len(frame.xy_px)
@@ -652,6 +675,10 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
             "rms_px": round(rms_px, 4),
             "n_used": int(att.n_used),
             "mirrored": bool(mirrored),
+            "distortion": None if not hasattr(att, "k1") else {
+                "k1": round(float(att.k1), 6), "k2": round(float(att.k2), 6), "terms": int(att.n_terms),
+                "scale_px": round(float(att.scale), 3), "model": "undistortion r_u = r_d (1 + k1 rho^2 + "
+                "k2 rho^4), rho = r_d / scale (mvdt_jax.distortion)"},
         }
         wcs_args = (centre_in, camera, mirrored)
     summary = {
@@ -687,12 +714,15 @@ def _frame_solution(f: Frame, labels, att, rays, one, mirrored: bool, *, camera:
 
 
 def frame_wcs(att, centre_px, camera: Camera, mirrored: bool):
-    """FITS TAN WCS header of a solved frame. A mirrored solution was fitted in the flipped frame
-    ``(x, -y)``: its CD matrix's y column changes sign, so ``det CD < 0`` says the image is mirrored."""
+    """FITS WCS header of a solved frame: TAN, or TAN-SIP where the camera has radial distortion. A
+    mirrored solution was fitted in the flipped frame ``(x, -y)``: its CD matrix's y column changes
+    sign, so ``det CD < 0`` says the image is mirrored."""
     from .wcs import tan_wcs_header
 
+    k1, k2 = float(getattr(att, "k1", 0.0)), float(getattr(att, "k2", 0.0))
     header = tan_wcs_header(np.asarray(att.rotation, np.float64), float(att.focal),
-                            np.asarray(centre_px, np.float64), int(camera.width_px), int(camera.height))
+                            np.asarray(centre_px, np.float64), int(camera.width_px), int(camera.height),
+                            k1=k1, k2=k2, distortion_scale_px=float(getattr(att, "scale", 0.0)) or None)
     if mirrored:
         for key in ("CD1_2", "CD2_2"):
             header[key] = -header[key]
