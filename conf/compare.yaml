@@ -8,11 +8,11 @@
 #   python experiments/compare.py protocols=[camera] algorithms=[gmv,pyramid,tetra3rs,cedar]
 defaults:
   - _self_
-  - camera: generic      # conf/camera/: protocols=[camera] only
+  - camera: generic      # mvdt_jax/data/camera/: protocols=[camera] only
   - override hydra/launcher: joblib_serial
 
 algorithms: [mvdt_faithful, mvdt_improved, gmv, pyramid, stod, siss, tetra3rs, cedar]
-protocols: [paper, sensor]   # and camera (conf/camera/, the cells below)
+protocols: [paper, sensor]   # and camera (mvdt_jax/data/camera/, the cells below)
 fovs: [12, 16]
 # (sigma false, phi missing) cells: the Fig. 9 axes (0..4)
 cells: [[0, 0], [1, 0], [2, 0], [4, 0], [0, 1], [0, 2], [0, 4]]
@@ -36,6 +36,8 @@ results_dir: results
 records_dir: ${results_dir}/records/compare
 
 hydra:
+  searchpath:         # the camera group (camera: ...) is package data: mvdt_jax/data/camera/
+    - pkg://mvdt_jax.data
   run:
     dir: outputs/compare/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:

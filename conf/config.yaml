@@ -9,13 +9,13 @@ defaults:
   - catalog: contest2019
   - algorithm: mvdt
   - grid: table3
-  - camera: generic      # conf/camera/: used by protocol=camera only
+  - camera: generic      # mvdt_jax/data/camera/: used by protocol=camera only
   - override hydra/launcher: joblib_serial   # conf/hydra/launcher/: joblib, n_jobs=1
 
 fov: 12              # square field side in degrees (> 0); the paper uses 12 and 16 (20 for real maps)
 lambda: N            # reference stars per map: an integer >= 1, or N (every star)
 mode: faithful       # faithful | improved
-protocol: paper      # paper | sensor (SPEC "Simulation protocols") | camera (conf/camera/, grid=depth)
+protocol: paper      # paper | sensor (SPEC "Simulation protocols") | camera (mvdt_jax/data/camera/, grid=depth)
 sky_mag: 9.0         # protocol=camera: the sky the camera sees, Hipparcos to this V
 n_maps: 1000         # simulated maps per cell
 batch_size: 250      # maps per identify call (fixed shape: one compilation per run)
@@ -29,6 +29,8 @@ records_dir: ${results_dir}/records/sweep    # one JSON record per cell
 compilation_cache: auto  # JAX's persistent compilation cache: auto ($MVDT_JAX_CACHE_DIR or ~/.cache/mvdt_jax/xla), a folder, or null (off)
 
 hydra:
+  searchpath:         # the camera group (camera: ...) is package data: mvdt_jax/data/camera/
+    - pkg://mvdt_jax.data
   run:
     dir: outputs/sweep/${now:%Y-%m-%d}/${now:%H-%M-%S}
   sweep:

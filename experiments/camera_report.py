@@ -21,11 +21,20 @@ ROOT = Path(__file__).resolve().parents[1]
 TARGET_SUCCESS = 0.99  # the recommended depth: the shallowest with at least this map success at the limit
 
 
-def _preset_fovs() -> dict:
+def _presets() -> dict:
+    """The camera presets' fields by name (package data ``mvdt_jax/data/camera/*.yaml``, the Hydra group
+    ``camera``)."""
+    from importlib import resources
+
     import yaml
 
-    return {p.stem: float((yaml.safe_load(p.read_text()) or {}).get("fov_deg", 0.0))
-            for p in (ROOT / "conf" / "camera").glob("*.yaml")}
+    folder = resources.files("mvdt_jax.data").joinpath("camera")
+    return {p.name[:-5]: yaml.safe_load(p.read_text()) or {}
+            for p in sorted(folder.iterdir(), key=lambda p: p.name) if p.name.endswith(".yaml")}
+
+
+def _preset_fovs() -> dict:
+    return {name: float(preset.get("fov_deg", 0.0)) for name, preset in _presets().items()}
 
 
 def camera_label(r: dict) -> str:
@@ -91,18 +100,15 @@ def preset_recommendations(df: pd.DataFrame) -> dict:
     """Per camera preset run as it is (its own FOV, no distortion): the catalog depth with the best
     improved-mode map success at the preset's own detection limit (ties: the shallower depth), with
     that cell's numbers. Presets without records at their limit are left out."""
-    import yaml
-
     out = {}
-    for path in sorted((ROOT / "conf" / "camera").glob("*.yaml")):
-        preset = yaml.safe_load(path.read_text()) or {}
+    for name, preset in _presets().items():
         limit = float(preset.get("detect_mag50", float("nan")))
-        sub = df[(df["camera_key"] == path.stem) & (df["label"] == RECOMMENDED_LABEL)
+        sub = df[(df["camera_key"] == name) & (df["label"] == RECOMMENDED_LABEL)
                  & (df["detect_limit"] == limit)]
         if sub.empty:
             continue
         best = sub.sort_values(["map_success", "catalog_mag_limit"], ascending=[False, True]).iloc[0]
-        out[path.stem] = {
+        out[name] = {
             "width_px": int(preset["width_px"]), "height_px": int(preset["height_px"]),
             "fov_deg": float(preset["fov_deg"]), "detect_limit": limit,
             "mag_limit": float(best["catalog_mag_limit"]),
