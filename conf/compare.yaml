@@ -7,6 +7,7 @@
 # The camera protocol has its own FOV (the camera's) and (depth, limit) cells, always of Hipparcos:
 #   python experiments/compare.py protocols=[camera] algorithms=[gmv,pyramid,tetra3rs,cedar]
 defaults:
+  - compare_schema      # experiments/schema.py: the type and allowed values of every key
   - _self_
   - camera: generic      # mvdt_jax/data/camera/: protocols=[camera] only
   - override hydra/launcher: joblib_serial

@@ -5,6 +5,7 @@
 #   python experiments/sweep.py fov=16 grid=fig9              # Fig. 9 curves (sigma 0..5 | phi 0..5)
 # Groups listed after _self_ override the values below; the command line overrides everything.
 defaults:
+  - sweep_schema      # experiments/schema.py: the type and allowed values of every key
   - _self_
   - catalog: contest2019
   - algorithm: mvdt

@@ -2,6 +2,7 @@
 frames and measured fluxes, and ``experiments/compare.py protocols=[camera]`` end to end."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,26 +15,30 @@ from mvdt_jax.database_cache import load_or_build_database
 from mvdt_jax.peers.common import frame_orders
 
 W_PX, H_PX = 1024, 768
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def frames():
-    """12 generic-camera frames (1024 x 768, 11.4 deg), limit 6.5, guide catalog V <= 6."""
-    base = dataclasses.replace(load_camera_preset("generic"), width_px=W_PX, height_px=H_PX, fov_deg=11.4)
+    """12 generic-camera frames (1024 x 768, 11.4 deg), limit 6.5, guide catalog V <= 6; the camera an
+    identifier is told (the optical centre and the focal length)."""
+    cam, det, name = load_camera_preset("generic")
+    cam = dataclasses.replace(cam, width_px=W_PX, height_px=H_PX, fov_deg=11.4)
     cat = mj.load_catalog("hipparcos", mag_limit=6.0)
-    db = load_or_build_database(cat, base.fov_deg)
+    db = load_or_build_database(cat, cam.fov_deg)
     sky = mj.load_catalog("hipparcos", mag_limit=8.0)
-    maps, _ = camera_cells.camera_frames(db, base, 6.5, 0, 12, sky)
-    return base, cat, db, maps
+    maps, _ = camera_cells.camera_frames(db, (cam, det, name), 6.5, 0, 12, sky)
+    return maps.camera, cat, db, maps
 
 
 @pytest.mark.slow
 def test_brightest_references_are_the_brightest(frames):
-    base, _, db, maps = frames
+    camera, _, db, maps = frames
+    assert camera.centre == (W_PX / 2, H_PX / 2) and camera.focal is not None
     flux = np.asarray(maps.info["flux"])
     lam = 6
-    kw = dict(lam=lam, mode="improved", optical_centre=(W_PX / 2, H_PX / 2), focal=base.f_px)
-    res = mj.solve(mj.MVDT.of(reference="brightest", **kw), db, maps.xy, maps.valid, flux=flux)
+    brightest = mj.MVDT.of(lam, "improved", reference="brightest")
+    res = mj.solve(brightest, db, maps.xy, maps.valid, camera=camera, flux=flux)
     valid = np.asarray(maps.valid)
     ref = np.asarray(res.ref_index)
     assert (ref >= 0).sum() >= 8  # most frames solve from their 6 brightest points
@@ -42,13 +47,14 @@ def test_brightest_references_are_the_brightest(frames):
         assert ref[b] in brightest
     # the flux decides: reversing it makes the faintest points the references
     inverse = np.divide(1.0, flux, out=np.zeros_like(flux), where=valid)
-    rev = mj.solve(mj.MVDT.of(reference="brightest", **kw), db, maps.xy, maps.valid, flux=inverse)
+    rev = mj.solve(brightest, db, maps.xy, maps.valid, camera=camera, flux=inverse)
     for b in np.nonzero(np.asarray(rev.ref_index) >= 0)[0]:
         faintest = np.argsort(np.where(valid[b], flux[b], np.inf), kind="stable")[:lam]
         assert int(rev.ref_index[b]) in faintest
     # other reference rules ignore the flux
-    a = mj.solve(mj.MVDT.of(**kw), db, maps.xy, maps.valid)
-    c = mj.solve(mj.MVDT.of(**kw), db, maps.xy, maps.valid, flux=np.zeros_like(flux))
+    a = mj.solve(mj.MVDT.of(lam, "improved"), db, maps.xy, maps.valid, camera=camera)
+    plain = mj.MVDT.of(lam, "improved")
+    c = mj.solve(plain, db, maps.xy, maps.valid, camera=camera, flux=np.zeros_like(flux))
     np.testing.assert_array_equal(np.asarray(a.labels), np.asarray(c.labels))
 
 
@@ -94,6 +100,7 @@ def test_compare_camera_protocol_tiny_run(tmp_path):
                        "limits=[6.5]", "n_maps=6", "report=false", f"results_dir={tmp_path}"])
     s = compare.validate(cfg)
     assert s.depths == (6.0,) and s.limits == (6.5,) and s.camera["name"] == "generic"
+    assert [j.id for j in s.jobs] == ["pyramid", "mvdt_improved"]
     out = compare.run_compare(cfg)
     assert len(out) == 2
     recs = {r["algorithm"]: r for r in records.load_records(s.records_dir)}
@@ -102,6 +109,8 @@ def test_compare_camera_protocol_tiny_run(tmp_path):
     assert pyr["detect_limit"] == 6.5 and pyr["camera"]["width_px"] == 1024 and pyr["n_maps"] == 6
     assert pyr["n_guide"] > 0 and pyr["n_points"] == pyr["n_guide"] + pyr["n_not_in_catalog"] + pyr[
         "n_false"] + pyr["n_blend"]
+    committed = records.read_record(next((ROOT / "results" / "records" / "compare").glob("pyramid_camera-*")))
+    assert set(pyr) == set(committed)  # the comparison's camera record fields
     # the camera report takes the baselines from the comparison, MVDT-SI from the sweep only
     df = camera_report.camera_frame(tmp_path)
     assert set(df["label"]) == {"Pyramid †"}

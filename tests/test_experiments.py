@@ -1,19 +1,23 @@
-"""The experiment layer: every config composes, the sweep command writes records, tables and figures,
-bad values stop with one line, a resumed sweep recomputes nothing, the report picks up any record."""
+"""The experiment layer: every config composes against its schema, bad values stop with one line, the
+sweep command writes records, tables and figures, a resumed run recomputes nothing, the committed
+records keep their names, the report picks up any record."""
 
 from __future__ import annotations
 
+import json
+import logging
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from hydra import compose, initialize_config_dir
 
-from experiments import records, report, sweep
+import mvdt_jax as mj
+from experiments import compare, grid, records, report, schema, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
@@ -22,28 +26,35 @@ SWEEP = ROOT / "experiments" / "sweep.py"
 TINY = ["fov=12", "n_maps=8", "batch_size=8", "sigma=[0,1]", "phi=[0,2]", "progress=false"]
 
 
-def run_sweep_cli(args, out: Path, timeout=300):
-    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-    cmd = [sys.executable, str(SWEEP), *args, f"results_dir={out}", f"hydra.run.dir={out}/hydra"]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=env)
-
-
-def compose_cfg(overrides):
+def compose_cfg(overrides, name="config"):
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF), job_name="test"):
-        return compose("config", overrides=list(overrides))
+        return compose(name, overrides=list(overrides))
+
+
+def one_line_error(capsys, app, argv) -> str:
+    """The command ``app`` (sweep or compare) on ``argv`` in this process: exit status 2 and one line on
+    stderr, returned."""
+    with pytest.raises(SystemExit) as exit_:
+        app.cli(list(argv))
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: invalid") and "Traceback" not in err, err
+    return lines[0]
 
 
 # ---------------------------------------------------------------------------------------------- configs
 
 def test_every_config_composes():
     primaries = sorted(p.stem for p in CONF.glob("*.yaml"))
-    assert "config" in primaries
+    assert {"config", "compare"} <= set(primaries)
     with initialize_config_dir(version_base="1.3", config_dir=str(CONF), job_name="test"):
         for name in primaries:
             cfg = compose(name, return_hydra_config=True)
             assert cfg.hydra.launcher is not None
-        options = [(g, o) for g in sweep.GROUPS for o in sweep.group_options(g)]
-        assert len(options) >= 2 + 2 + 5
+        groups = ("catalog", "algorithm", "grid", "camera")
+        options = [(g, o) for g in groups for o in schema.group_options(g)]
+        assert len(options) >= 2 + 2 + 5 + 3
         for group, option in options:  # every option of every group composes and validates
             s = sweep.validate(compose("config", overrides=[f"{group}={option}"]))
             assert s.cells and s.records_dir.is_absolute()
@@ -59,35 +70,71 @@ def test_every_config_composes():
 
 def test_defaults_and_presets():
     s = sweep.validate(compose_cfg([]))
-    assert (s.fov_deg, s.lambda_label, s.mode, s.protocol, s.n_maps) == (12.0, "N", "faithful", "paper", 1000)
+    (job,) = s.jobs
+    assert (s.fovs, job.lambda_label, job.mode, s.protocols) == ((12.0,), "N", "faithful", ("paper",))
+    assert s.n_maps == 1000 and job.n_maps == 1000
+    assert (job.id, job.name, s.experiment) == ("mvdt_faithful", "MVDT-SI", "sweep")
     assert s.cells == tuple((a, b) for a in range(3) for b in range(3))  # Table 3's block
     fig9 = sweep.validate(compose_cfg(["grid=fig9", "fov=16"])).cells
     assert len(fig9) == 11 and all(a == 0 or b == 0 for a, b in fig9) and (5, 0) in fig9 and (0, 5) in fig9
-    svst = sweep.validate(compose_cfg(["algorithm=svst"]))
-    assert svst.lambda_label == 1 and svst.mode_label is None and svst.algorithm == "SVST-SI"
+    (svst,) = sweep.validate(compose_cfg(["algorithm=svst"])).jobs
+    assert svst.lambda_label == 1 and svst.mode is None and svst.name == "SVST-SI" and svst.id == "svst_si"
     assert sweep.validate(compose_cfg(["lambda=10", "sigma=3", "phi=[1,0]"])).cells == ((3, 0), (3, 1))
+    (imp,) = sweep.validate(compose_cfg(["mode=improved", "lambda=n"])).jobs
+    assert imp.id == "mvdt_improved" and imp.lam is None and imp.lambda_label == "N"
+    c = compare.validate(compose_cfg([], "compare"))
+    peers = [(j.id, j.order, j.n_maps) for j in c.jobs if j.family == "peer"]
+    assert ("cedar", "brightest", 100) in peers and ("tetra3rs", "random", 200) in peers
+    assert c.experiment == "compare" and c.protocols == ("paper", "sensor") and c.fovs == (12.0, 16.0)
 
 
-@pytest.mark.parametrize("override, key", [
+@pytest.mark.parametrize("argv, key", [
     ("fov=-1", "fov"), ("lambda=0", "lambda"), ("lambda=foo", "lambda"), ("catalog=foo", "catalog"),
-    ("mode=fast", "mode"), ("fov=12,-3", "fov"), ("lambda=N algorithm=svst", "lambda"),
-    ("compilation_cache=[1]", "compilation_cache"),
+    ("mode=fast", "mode"), ("-m fov=12,-3", "fov"), ("fov=12,-3", "fov"),
+    ("lambda=N algorithm=svst", "lambda"),
+    ("compilation_cache=[1]", "compilation_cache"), ("n_maps=abc", "n_maps"), ("batch_size=0", "batch_size"),
+    ("+algorithm.options.foo=1", "algorithm.options"), ("+algorithm.options.skip_ranks=99", "skip_ranks"),
+    ("foo=1", "foo"), ("catalog.foo=1", "catalog.foo"), ("fov=[", "fov"), ("camera=nope", "camera"),
+    ("-m mode=faithful,improved fov=12,16 protocol=lab", "protocol"),
+    # the camera protocol
+    ("protocol=camera grid=depth", "catalog"),
+    ("protocol=camera catalog=hipparcos grid=depth sigma=[1]", "sigma"),
+    ("protocol=camera catalog=hipparcos grid=depth camera.centroid_noise_px=-1", "camera"),
+    ("protocol=camera catalog=hipparcos grid=depth depths=[40]", "depths"),
+    ("protocol=camera catalog=hipparcos grid=depth camera.width_px=0", "camera"),
+    ("protocol=camera catalog=hipparcos sigma=0 phi=0", "depths"),
+    ("protocol=camera catalog=hipparcos sigma=0 phi=[0]", "depths"),
 ])
-def test_bad_values_stop_with_one_line(tmp_path, override, key):
-    r = run_sweep_cli(override.split(), tmp_path, timeout=60)
-    assert r.returncode != 0
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1, r.stderr
-    assert key in lines[0] and "allowed" in lines[0] and "Traceback" not in r.stderr
-    assert not (tmp_path / "records").exists()
-
-
-def test_bad_database_option_stops_with_one_line(tmp_path):
-    r = run_sweep_cli(["+algorithm.options.skip_ranks=99", "n_maps=4", "batch_size=4"], tmp_path, timeout=120)
-    assert r.returncode != 0 and "Traceback" not in r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "skip_ranks" in lines[0], r.stderr
+def test_bad_values_stop_with_one_line(capsys, tmp_path, argv, key):
+    line = one_line_error(capsys, sweep, [*argv.split(), f"results_dir={tmp_path}"])
+    # a camera the simulator refuses and a grammar error keep the library's and Hydra's words
+    assert key in line and ("allowed" in line or key == "camera" or argv == "fov=[")
     assert not list(tmp_path.rglob("*.json"))
+
+
+@pytest.mark.parametrize("argv, key", [
+    ("algorithms=[gmv,astrometry]", "algorithms"), ("protocols=[lab]", "protocols"), ("cells=[[0]]", "cells"),
+    ("+n_maps_for.foo=3", "n_maps_for"), ("peer_orders=[faintest]", "peer_orders"), ("fovs=[95]", "fovs"),
+    ("catalog=foo", "catalog"), ("latency_repeats=-1", "latency_repeats"),
+    ("protocols=[camera] camera.width_px=0", "camera"), ("protocols=[camera] depths=[]", "depths"),
+    ("protocols=[camera] limits=[40]", "limits"),
+])
+def test_compare_bad_values_stop_with_one_line(capsys, argv, key):
+    assert key in one_line_error(capsys, compare, argv.split())
+
+
+def test_command_line_end_to_end(tmp_path):
+    """The one real command line: Hydra's entry point, a multirun sweep with a bad value, refused
+    before any job starts (one line, exit status 2, nothing written)."""
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])  # this checkout's modules
+    cmd = [sys.executable, str(SWEEP), "-m", "fov=12,-3", "n_maps=4", f"results_dir={tmp_path}",
+           f"hydra.sweep.dir={tmp_path}/multirun"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "fov" in lines[0] and "allowed" in lines[0], r.stderr
+    assert not (tmp_path / "multirun").exists() and not list(tmp_path.rglob("*.json"))
 
 
 def test_validate_in_process():
@@ -95,7 +142,50 @@ def test_validate_in_process():
         sweep.validate(compose_cfg(["lambda=0"]))
     with pytest.raises(sweep.ConfigError, match="batch_size"):
         sweep.validate(compose_cfg(["batch_size=0"]))
-    assert sweep.check_value("lambda", "n") == "N" and sweep.check_value("fov", 16) == 16.0
+    assert schema.lambda_value("n") is None and schema.lambda_value("10") == 10
+    runs = schema.check_overrides("config", ["-m", "fov=12,16", "lambda=N,10", "hydra.launcher.n_jobs=2"])
+    assert sorted((r.fovs[0], str(r.jobs[0].lambda_label)) for r in runs) == [
+        (12.0, "10"), (12.0, "N"), (16.0, "10"), (16.0, "N")]
+
+
+def test_what_each_identifier_is_told():
+    """The camera rules of the runner: MVDT-SI never gets the focal length on paper maps and sensor
+    frames, gets the sensor frame's centre (SVST-SI not); baselines and peers get the true camera; on
+    camera frames MVDT-SI gets what a real camera knows."""
+    sensor = mj.Camera(width_px=1024, fov_deg=12.0, centre_px=(512.0, 512.0))
+    paper = mj.Camera(focal_px=np.array([3000.0, 3100.0]))
+    mv, sv, gmv = (grid.Job(i, "x", 8) for i in ("mvdt_improved", "svst_si", "gmv"))
+    assert grid.told(mv, "sensor", sensor).focal is None
+    assert grid.told(mv, "sensor", sensor).centre == (512, 512)
+    assert grid.told(sv, "sensor", sensor).centre is None
+    assert grid.told(mv, "paper", paper).focal is None and grid.told(gmv, "paper", paper) == paper
+    assert grid.told(gmv, "sensor", sensor) == sensor and grid.told(mv, "camera", sensor) == sensor
+
+
+def test_committed_records_keep_their_names():
+    """Every committed record's file name is what the runner names its cell (a re-run finds and skips
+    it), rebuilt from the record's own fields."""
+    n = 0
+    for folder in ("sweep", "compare"):
+        for p in sorted((ROOT / "results" / "records" / folder).glob("*.json")):
+            r = json.loads(p.read_text())
+            opts = dict(r.get("options") or {})
+            order = opts.pop("order", None) if r["experiment"] == "compare" else None
+            ident = next(k for k, v in mj.IDENTIFIERS.items() if k != "mvdt_cascade"
+                         and v.name == r["algorithm"] and grid.MODES.get(k) == r["mode"])
+            lam = None if r.get("lambda") in ("N", None) else int(r["lambda"])
+            job = grid.Job(ident, r["algorithm"], r["n_maps"], lam=lam, options=opts, order=order)
+            run = grid.Run(r["experiment"], (job,), (r["protocol"],), (r["fov_deg"],), (), r["n_maps"], 1,
+                           r["seed"], r["catalog"], ROOT, ROOT, sky_mag=r.get("sky_mag", 9.0),
+                           catalog_options=r.get("catalog_options") or {})
+            if r["protocol"] == "camera":
+                cell = grid.Cell("camera", r["fov_deg"], depth=r["catalog_mag_limit"],
+                                 limit=r["detect_limit"])
+            else:
+                cell = grid.Cell(r["protocol"], r["fov_deg"], r["sigma"], r["phi"])
+            assert grid.record_name(run, job, cell, r.get("camera")) == p.stem
+            n += 1
+    assert n >= 800
 
 
 # ---------------------------------------------------------------------------------------------- sweep
@@ -103,8 +193,8 @@ def test_validate_in_process():
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep")
-    r = run_sweep_cli([*TINY, f"compilation_cache={out}/xla"], out)
-    assert r.returncode == 0, r.stderr[-3000:]
+    recs = sweep.run_sweep(compose_cfg([*TINY, f"results_dir={out}", f"compilation_cache={out}/xla"]))
+    assert len(recs) == 4
     return out
 
 
@@ -116,9 +206,12 @@ def test_sweep_writes_records_tables_figures(tiny):
         assert r["experiment"] == "sweep" and r["n_maps"] == 8 and r["lambda"] == "N" and r["fov_deg"] == 12.0
         assert 0 <= r["star_accuracy_lo"] <= r["star_accuracy"] <= r["star_accuracy_hi"] <= 1
         assert r["time_per_map_s"] > 0 and r["compile_s"] >= 0 and r["db_bytes"] > 0
-        assert r["compilation_cache"] is True
+        assert r["compilation_cache"] is True and r["batch_size"] == 8 and r["n_batches"] == 1
         for k in ("jax_version", "numpy_version", "device", "git_commit", "seed", "library_sha1"):
             assert k in r
+    committed = json.loads(next((ROOT / "results" / "records" / "sweep").glob("MVDT-SI_faithful_paper_*"))
+                           .read_text())
+    assert set(recs[0]) == set(committed) | {"compilation_cache"}  # the sweep's record fields
 
     assert len(list((tiny / "xla").iterdir())) > 0  # the compiled kernels were kept for a re-run
     t1 = pd.read_csv(tiny / "tables" / "table1_fov12.csv")
@@ -139,78 +232,67 @@ def test_sweep_writes_records_tables_figures(tiny):
     assert img.ndim == 3 and img.shape[0] > 200 and img.shape[1] > 200
 
 
-def test_resumed_sweep_recomputes_nothing(tiny):
+@pytest.mark.slow
+def test_resumed_sweep_recomputes_nothing(tiny, caplog):
     before = {p: p.stat().st_mtime_ns for p in (tiny / "records" / "sweep").glob("*.json")}
-    r = run_sweep_cli(TINY, tiny, timeout=120)
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert "4 already done, 0 to run" in r.stdout + r.stderr
+    with caplog.at_level(logging.INFO, logger="grid"):
+        recs = sweep.run_sweep(compose_cfg([*TINY, f"results_dir={tiny}", "report=false"]))
+    assert "4 already done, 0 to run" in caplog.text and len(recs) == 4
     assert {p: p.stat().st_mtime_ns for p in (tiny / "records" / "sweep").glob("*.json")} == before
 
 
-def _fake_cell(calls):
-    def fake(s, db, n_max, sigma, phi, warm, on_batch=None):
-        calls.append((sigma, phi))
-        m = {k: 0.5 for k in sweep.METRIC_KEYS}
-        m.update(time_per_map_s=1e-3, latency_s=None, compile_s=0.0, n_max=n_max)
-        return m
-    return fake
-
-
-def test_interrupted_sweep_resumes_only_missing_cells(tiny, tmp_path, monkeypatch):
-    out = tmp_path / "copy"
-    shutil.copytree(tiny / "records", out / "records")
-    files = sorted((out / "records" / "sweep").glob("*.json"))
-    files[0].unlink()  # as if the run had stopped before this cell
-    kept = {p: p.stat().st_mtime_ns for p in files[1:]}
-    calls = []
-    monkeypatch.setattr(sweep, "_evaluate_cell", _fake_cell(calls))
-    cfg = compose_cfg([*TINY, f"results_dir={out}", "report=false"])
-    recs = sweep.run_sweep(cfg)
-    assert len(calls) == 1 and len(recs) == 4
-    assert {p: p.stat().st_mtime_ns for p in files[1:]} == kept
-
-    calls.clear()
-    sweep.run_sweep(compose_cfg([*TINY, f"results_dir={out}", "report=false", "force=true"]))
-    assert sorted(calls) == [(0, 0), (0, 2), (1, 0), (1, 2)]
-
-
-def _fake_identify(calls):
-    """Stands in for mj.identify (no compilation): records the call, labels nothing."""
-    from types import SimpleNamespace
-
-    import numpy as np
-
-    def fake(db, xy, valid=None, lam=None, mode="faithful", key=None, **kw):
-        calls.append(dict(lam=lam, mode=mode, **kw))
-        b, n = xy.shape[:2]
-        return SimpleNamespace(labels=np.full((b, n), -1, np.int32), window_certified=np.ones(b, np.float32),
-                               n_matched=np.zeros(b, np.int32), identified=np.zeros(b, bool),
-                               reason=np.ones(b, np.int32))
+def _fake_measure(calls):
+    def fake(run, solver, cell, maps):
+        calls.append((cell.sigma, cell.phi))
+        n = solver.job.n_maps
+        return grid.Measured(labels=np.asarray(maps.truth)[:n], wall_s=1e-3, time_per_map_s=1e-3,
+                             batch_size=n, batch_times_s=[1e-3], certified=1.0)
     return fake
 
 
 def _fake_simulate(db, key, n_maps, protocol="paper", sigma=0, phi=0, n_max=None, **kw):
     """Stands in for mj.simulate (no compilation): 30 random points per map, truth = their index."""
-    import numpy as np
-
-    import mvdt_jax as mj
-
     rng = np.random.default_rng(0)
     n = n_max or 40
     valid = np.arange(n)[None, :].repeat(n_maps, 0) < 30
     truth = np.where(valid, np.arange(n)[None, :] + 1, -1).astype(np.int32)
+    camera = mj.Camera(focal_px=np.full(n_maps, 3000.0))
     return mj.StarMaps(xy=rng.uniform(-1, 1, (n_maps, n, 2)).astype(np.float32), valid=valid, truth=truth,
-                       parity="physical", info={})
+                       camera=camera, info={})
+
+
+def test_interrupted_sweep_resumes_only_missing_cells(tmp_path, monkeypatch):
+    out = tmp_path / "copy"
+    calls = []
+    monkeypatch.setattr(grid, "measure", _fake_measure(calls))
+    monkeypatch.setattr(mj, "simulate", _fake_simulate)
+    cfg = [*TINY, f"results_dir={out}", "report=false"]
+    assert len(sweep.run_sweep(compose_cfg(cfg))) == 4 and len(calls) == 4
+    files = sorted((out / "records" / "sweep").glob("*.json"))
+    files[0].unlink()  # as if the run had stopped before this cell
+    kept = {p: p.stat().st_mtime_ns for p in files[1:]}
+    calls.clear()
+    recs = sweep.run_sweep(compose_cfg(cfg))
+    assert len(calls) == 1 and len(recs) == 4
+    assert {p: p.stat().st_mtime_ns for p in files[1:]} == kept
+
+    calls.clear()
+    sweep.run_sweep(compose_cfg([*cfg, "force=true"]))
+    assert sorted(calls) == [(0, 0), (0, 2), (1, 0), (1, 2)]
 
 
 @pytest.fixture
 def fake_library(monkeypatch):
-    """mj.identify (as the solver registry calls it) and mj.simulate replaced by fakes; the identify calls
-    are returned."""
-    import mvdt_jax as mj
-
+    """mj.solve (as the runner calls it) and mj.simulate replaced by fakes that compile nothing: every
+    solve labels nothing; the identifiers and cameras it was given are returned."""
     calls = []
-    monkeypatch.setattr(mj.solvers, "identify", _fake_identify(calls))
+
+    def fake_solve(ident, db, xy, valid=None, *, camera=None, flux=None, key=None, truth=None):
+        calls.append(dict(ident=ident, camera=camera))
+        b, n = xy.shape[:2]
+        return mj.result.host_solution(np.full((b, n), -1, np.int32), np.zeros(b, bool))
+
+    monkeypatch.setattr(mj, "solve", fake_solve)
     monkeypatch.setattr(mj, "simulate", _fake_simulate)
     return calls
 
@@ -219,10 +301,9 @@ CLEAN_TINY = ["grid=clean", "n_maps=8", "batch_size=8", "progress=false", "repor
 
 
 def test_svst_cell(tmp_path, fake_library, db12):
-    import mvdt_jax as mj
-
     (rec,) = sweep.run_sweep(compose_cfg(["algorithm=svst", *CLEAN_TINY, f"results_dir={tmp_path}"]))
-    assert fake_library and all(c["config"] == mj.SVST_SI for c in fake_library)
+    assert fake_library and all(c["ident"].config == mj.SVST.config for c in fake_library)
+    assert all(c["camera"].centre is None and c["camera"].focal is None for c in fake_library)
     assert rec["algorithm"] == "SVST-SI" and rec["lambda"] == 1 and rec["mode"] is None
     assert rec["star_accuracy"] == 0.0 and rec["n_points"] == 8 * 30
     assert 0 < rec["db_bytes"] < db12.nbytes("matching")  # the single-triangle half of the matching arrays
@@ -232,19 +313,20 @@ def test_svst_cell(tmp_path, fake_library, db12):
 def test_improved_mode_goes_through(tmp_path, fake_library):
     cfg = compose_cfg(["mode=improved", "lambda=10", *CLEAN_TINY, f"results_dir={tmp_path}"])
     (rec,) = sweep.run_sweep(cfg)
-    assert fake_library and all(c["mode"] == "improved" and c["lam"] == 10 for c in fake_library)
-    assert rec["mode"] == "improved"
+    assert fake_library and all(c["ident"].mode == "improved" and c["ident"].config.lam == 10
+                                for c in fake_library)
+    assert rec["mode"] == "improved" and rec["lambda"] == 10
     assert "improved" in next((tmp_path / "records" / "sweep").glob("*.json")).name
 
 
-def test_identify_refusal_is_one_line(tmp_path, fake_library, monkeypatch):
-    import mvdt_jax as mj
-
+def test_identify_refusal_is_one_line(tmp_path, fake_library, monkeypatch, capsys):
     def refuse(*a, **k):
         raise ValueError("mode='improved' is not available yet in this version")
-    monkeypatch.setattr(mj.solvers, "identify", refuse)
-    with pytest.raises(sweep.SweepError, match="not available yet"):
-        sweep.run_sweep(compose_cfg(["mode=improved", *CLEAN_TINY, f"results_dir={tmp_path}"]))
+    monkeypatch.setattr(mj, "solve", refuse)
+    with pytest.raises(SystemExit) as exit_:  # after Hydra has started the job: the job's one line
+        schema.run_job("config", compose_cfg(["mode=improved", *CLEAN_TINY, f"results_dir={tmp_path}"]))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and "not available yet" in err[0]
     assert not list(tmp_path.rglob("*.json"))
 
 
@@ -413,6 +495,9 @@ def test_camera_depth_grid_smoke(tmp_path):
         assert r["protocol"] == "camera" and r["camera_name"] == "generic" and r["n_maps"] == 16
         assert r["n_guide"] + r["n_not_in_catalog"] + r["n_false"] + r["n_blend"] == r["n_points"]
         assert 0.0 <= r["map_success"] <= 1.0 and r["wrong_id_rate"] <= 0.05
+    committed = next((ROOT / "results" / "records" / "sweep").glob("*camera-generic*"))
+    committed = json.loads(committed.read_text())
+    assert set(recs[0]) == set(committed)  # the sweep's camera record fields
     # the same frames at every depth: a deeper catalog holds more of the same detections
     assert recs[1]["n_guide"] >= recs[0]["n_guide"] and recs[0]["n_points"] == recs[1]["n_points"]
     files = sorted((tmp_path / "records" / "sweep").glob("*camera*.json"))
@@ -423,12 +508,3 @@ def test_camera_depth_grid_smoke(tmp_path):
     assert "| V ≤ 6 |" in table and "| V ≤ 6.5 |" in table
     assert (tmp_path / "figures" / "camera_depth_generic.png").stat().st_size > 0
     assert camera_report.recommended_depth(camera_report.camera_frame(tmp_path), 6.5) in (None, 6.0, 6.5)
-
-
-@pytest.mark.parametrize("bad", [["catalog=contest2019"], ["sigma=[1]"], ["camera.centroid_noise_px=-1"],
-                                 ["depths=[40]"], ["camera.width_px=0"]])
-def test_camera_bad_configs_one_line(tmp_path, bad):
-    proc = run_sweep_cli([*CAMERA_TINY, *bad], tmp_path)
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in proc.stderr
