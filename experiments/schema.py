@@ -60,12 +60,12 @@ def group_options(group: str) -> tuple[str, ...]:
     return tuple(sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml")))
 
 
-def _key(allowed: str, default=MISSING, factory=None, init: bool = True):
+def _key(allowed: str, default=MISSING, factory=None):
     """A schema field with the text of its allowed values (the one-line errors)."""
     meta = {"allowed": allowed}
     if factory is not None:
-        return field(default_factory=factory, metadata=meta, init=init)
-    return field(default=default, metadata=meta, init=init)
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 def _keyword_field(name: str, type_, default, allowed: str):
@@ -442,9 +442,11 @@ def _one_line(exc: BaseException, schema, overrides=()) -> str:
     return f"invalid configuration: {first}"
 
 
-# flags of Hydra's command line that take a value; a command naming another config is not checked here
-_VALUE_FLAGS = {"-c", "--cfg", "-p", "--package", "--info", "-i"}
-_OTHER_CONFIG = {"-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir"}
+# flags of Hydra's command line that take a value
+_VALUE_FLAGS = {"-c", "--cfg", "-p", "--package"}
+# a command naming another config, or asking for help, is not checked here
+_NOT_CHECKED = {"-cn", "--config-name", "-cp", "--config-path", "-cd", "--config-dir", "-h", "--help",
+                "--hydra-help", "-i", "--info", "-sc", "--shell-completion"}
 MAX_COMBINATIONS = 16
 
 
@@ -454,7 +456,7 @@ def _overrides(argv) -> list[str] | None:
         if skip:
             skip = False
             continue
-        if a.split("=")[0] in _OTHER_CONFIG:
+        if a.split("=")[0] in _NOT_CHECKED:
             return None
         if a in _VALUE_FLAGS:
             skip = True
@@ -462,7 +464,7 @@ def _overrides(argv) -> list[str] | None:
         if a.startswith("-") or "=" not in a:
             continue
         key = a.split("=", 1)[0].lstrip("+~")
-        if key.startswith("hydra"):
+        if key.startswith("hydra") or "${hydra" in a:  # Hydra's own keys (a job checks its config)
             continue
         args.append(a)
     return args
