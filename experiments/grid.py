@@ -358,13 +358,15 @@ class Solver:
         self.warm: tuple[float, int] | None = None  # (seconds, maps) of the warm-up call
         self.compile_s: float | None = None  # the warm-up minus its steady share (None: a peer)
 
-    def solve(self, xy, valid, truth, flux, camera, key_refs, batch_size: int):
-        """Labels ``[n, N]`` of ``n`` maps, the seconds of each call and the last solution."""
+    def solve(self, xy, valid, truth, flux, camera, key, batch_size: int):
+        """Labels ``[n, N]`` of ``n`` maps, the seconds of each call, the last solution and (MVDT-SI) each
+        map's window certification. ``key``: MVDT-SI's reference key (batch ``b`` draws from
+        ``fold_in(key, b)``), a baseline's or peer's int seed."""
         job = self.job
         if job.family != "mvdt":
             t0 = time.perf_counter()
             sol = mj.solve(self.ident, self.db, np.asarray(xy), np.asarray(valid), camera=camera, flux=flux,
-                           truth=np.asarray(truth), key=0 if key_refs is None else key_refs)
+                           truth=np.asarray(truth), key=key)
             return np.asarray(sol.labels), [time.perf_counter() - t0], sol, None
         n = xy.shape[0]
         bs = min(batch_size, n)
@@ -380,7 +382,7 @@ class Solver:
             sl = slice(b * bs, (b + 1) * bs)
             t0 = time.perf_counter()
             sol = mj.solve(self.ident, self.db, xy[sl], valid[sl], camera=camera,
-                           flux=None if flux is None else flux[sl], key=jax.random.fold_in(key_refs, b))
+                           flux=None if flux is None else flux[sl], key=jax.random.fold_in(key, b))
             sol = jax.block_until_ready(sol)
             times.append(time.perf_counter() - t0)
             labels.append(np.asarray(sol.labels))

@@ -37,8 +37,8 @@ def test_brightest_references_are_the_brightest(frames):
     assert camera.centre == (W_PX / 2, H_PX / 2) and camera.focal is not None
     flux = np.asarray(maps.info["flux"])
     lam = 6
-    brightest = mj.MVDT.of(lam, "improved", reference="brightest")
-    res = mj.solve(brightest, db, maps.xy, maps.valid, camera=camera, flux=flux)
+    by_flux = mj.MVDT.of(lam, "improved", reference="brightest")
+    res = mj.solve(by_flux, db, maps.xy, maps.valid, camera=camera, flux=flux)
     valid = np.asarray(maps.valid)
     ref = np.asarray(res.ref_index)
     assert (ref >= 0).sum() >= 8  # most frames solve from their 6 brightest points
@@ -47,13 +47,13 @@ def test_brightest_references_are_the_brightest(frames):
         assert ref[b] in brightest
     # the flux decides: reversing it makes the faintest points the references
     inverse = np.divide(1.0, flux, out=np.zeros_like(flux), where=valid)
-    rev = mj.solve(brightest, db, maps.xy, maps.valid, camera=camera, flux=inverse)
+    rev = mj.solve(by_flux, db, maps.xy, maps.valid, camera=camera, flux=inverse)
     for b in np.nonzero(np.asarray(rev.ref_index) >= 0)[0]:
         faintest = np.argsort(np.where(valid[b], flux[b], np.inf), kind="stable")[:lam]
         assert int(rev.ref_index[b]) in faintest
     # other reference rules ignore the flux
-    a = mj.solve(mj.MVDT.of(lam, "improved"), db, maps.xy, maps.valid, camera=camera)
     plain = mj.MVDT.of(lam, "improved")
+    a = mj.solve(plain, db, maps.xy, maps.valid, camera=camera)
     c = mj.solve(plain, db, maps.xy, maps.valid, camera=camera, flux=np.zeros_like(flux))
     np.testing.assert_array_equal(np.asarray(a.labels), np.asarray(c.labels))
 
@@ -145,7 +145,7 @@ def compare_cfg(overrides):
 def test_preset_recommendation_is_the_best_depth_at_the_preset_limit():
     import pandas as pd
 
-    limit = load_camera_preset("esa_tetra3").detect_mag50
+    limit = load_camera_preset("esa_tetra3")[1].detect_mag50
     rows = [dict(camera_key="esa_tetra3", label="MVDT-SI improved", detect_limit=limit, catalog_mag_limit=d,
                  map_success=ms, map_success_lo=ms - 0.02, wrong_id_rate=0.0, n_maps=1000, git_commit="x")
             for d, ms in ((6.5, 0.7), (7.0, 0.9), (7.5, 0.9), (8.0, 0.85))]

@@ -123,20 +123,6 @@ def test_compare_bad_values_stop_with_one_line(capsys, argv, key):
     assert key in one_line_error(capsys, compare, argv.split())
 
 
-def test_command_line_end_to_end(tmp_path):
-    """The one real command line: Hydra's entry point, a multirun sweep with a bad value, refused
-    before any job starts (one line, exit status 2, nothing written)."""
-    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])  # this checkout's modules
-    cmd = [sys.executable, str(SWEEP), "-m", "fov=12,-3", "n_maps=4", f"results_dir={tmp_path}",
-           f"hydra.sweep.dir={tmp_path}/multirun"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT, env=env)
-    assert r.returncode == 2, r.stderr
-    lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and "fov" in lines[0] and "allowed" in lines[0], r.stderr
-    assert not (tmp_path / "multirun").exists() and not list(tmp_path.rglob("*.json"))
-
-
 def test_validate_in_process():
     with pytest.raises(sweep.ConfigError, match="lambda"):
         sweep.validate(compose_cfg(["lambda=0"]))
@@ -192,9 +178,16 @@ def test_committed_records_keep_their_names():
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
+    """The one real command line: a tiny multirun sweep (one job, through the joblib launcher) that
+    writes records, tables and figures, with its own compilation cache (in this process the cache would
+    stay on for the rest of the session)."""
     out = tmp_path_factory.mktemp("sweep")
-    recs = sweep.run_sweep(compose_cfg([*TINY, f"results_dir={out}", f"compilation_cache={out}/xla"]))
-    assert len(recs) == 4
+    env = {k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])  # this checkout's modules
+    cmd = [sys.executable, str(SWEEP), "-m", *TINY, f"results_dir={out}", f"compilation_cache={out}/xla",
+           f"hydra.sweep.dir={out}/multirun"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
     return out
 
 
