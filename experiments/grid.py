@@ -492,7 +492,8 @@ def _block_label(run: Run, cells: tuple[Cell, ...], camera: dict | None) -> str:
             else f"{c.protocol} fov={c.fov_deg:g}")
     if len(run.jobs) == 1:
         j = run.jobs[0]
-        return f"{j.name} {j.mode or ''} {what} lambda={j.lambda_label}".replace("  ", " ")
+        lam = "" if j.lambda_label is None else f" lambda={j.lambda_label}"
+        return f"{j.name} {j.order or j.mode or ''} {what}{lam}".replace("  ", " ")
     return what
 
 
