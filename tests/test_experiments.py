@@ -368,7 +368,7 @@ def _md_headers(text: str) -> list[str]:
 
 
 def test_report_tables_carry_no_time_columns(tmp_path):
-    """Rows of one table come from records of different runs: no table shows their times (issue 15); the
+    """Rows of one table come from records of different runs: no table shows their times; the
     header points to perf.md, where times measured in one run are."""
     folder = tmp_path / "records" / "compare"
     for x in range(3):
