@@ -7,12 +7,13 @@
 # The camera protocol has its own FOV (the camera's) and (depth, limit) cells, always of Hipparcos:
 #   python experiments/compare.py protocols=[camera] algorithms=[gmv,pyramid,tetra3rs,cedar]
 defaults:
+  - compare_schema      # experiments/schema.py: the type and allowed values of every key
   - _self_
   - camera: generic      # mvdt_jax/data/camera/: protocols=[camera] only
   - override hydra/launcher: joblib_serial
 
 algorithms: [mvdt_faithful, mvdt_improved, gmv, pyramid, stod, siss, tetra3rs, cedar]
-protocols: [paper, sensor]   # and camera (conf/camera/, the cells below)
+protocols: [paper, sensor]   # and camera (mvdt_jax/data/camera/, the cells below)
 fovs: [12, 16]
 # (sigma false, phi missing) cells: the Fig. 9 axes (0..4)
 cells: [[0, 0], [1, 0], [2, 0], [4, 0], [0, 1], [0, 2], [0, 4]]
