@@ -513,8 +513,9 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("inputs", nargs="+", metavar="FILE",
                    help="image (TIFF, PNG, JPEG, FITS) or centroid list point_id,x_px,y_px[,flux|mag] "
                         "(x = column, y = row growing downwards, 0-based pixel centres)")
-    i.add_argument("--catalog", default=None, choices=["contest2019", "hipparcos"],
-                   help="guide catalog (default: hipparcos; contest2019 for the bundled contest maps)")
+    i.add_argument("--catalog", default=None, choices=["contest2019", "hipparcos", "gaia"],
+                   help="guide catalog (default: hipparcos, and the bundled Gaia DR3 + Hipparcos catalog "
+                        "for depths beyond V = 8; contest2019 for the bundled contest maps)")
     i.add_argument("--mag-limit", type=_mag_limit, default="auto",
                    help="catalog depth, V (hipparcos only; default auto: for a camera preset's frame size "
                         "and FOV the depth measured best for it, else the depth whose star density matches "

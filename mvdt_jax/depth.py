@@ -27,12 +27,22 @@ MAG_LIMIT_RANGE = (2.0, 12.0)  # what a given magnitude limit may be
 PRESET_FOV_TOLERANCE = 0.02  # a frame is a preset camera's when its size matches and its FOV is this close
 
 
-MAX_CATALOG_DEPTH = {"hipparcos": 8.5}  # beyond this the catalog is far from complete
+HIPPARCOS_COMPLETE_MAG = 8.0  # Hipparcos is complete to about V = 8; a deeper limit takes the gaia catalog
+MAX_CATALOG_DEPTH = {"hipparcos": 9.0, "gaia": 9.5}  # the deepest limit a frame's retries reach
 
 
 def max_catalog_depth(catalog: str) -> float:
     """The deepest V limit worth using with ``catalog`` (``-inf`` for a catalog of a fixed depth)."""
     return MAX_CATALOG_DEPTH.get(catalog, -np.inf)
+
+
+def catalog_for_depth(catalog: str, mag_limit: float | None) -> str:
+    """The catalog that holds the stars of ``catalog`` to ``mag_limit``: Hipparcos-2 lacks a growing
+    share of the stars fainter than :data:`HIPPARCOS_COMPLETE_MAG`, and the bundled Gaia DR3 +
+    Hipparcos catalog (the same HIP ids for its Hipparcos stars) holds them."""
+    if catalog == "hipparcos" and mag_limit is not None and mag_limit > HIPPARCOS_COMPLETE_MAG:
+        return "gaia"
+    return catalog
 
 
 class DepthError(ValueError):
@@ -88,7 +98,7 @@ def choose_mag_limit(n_points: int, camera: Camera, catalog: str = "hipparcos") 
     (:func:`recommended_mag_limit`, rule ``"preset NAME"``), else the density rule
     (:func:`auto_mag_limit`, rule ``"auto"``)."""
     rec = recommended_mag_limit(camera)
-    if rec is not None and catalog == "hipparcos":
+    if rec is not None and catalog in ("hipparcos", "gaia"):
         return rec[0], f"preset {rec[1]}"
     return auto_mag_limit(n_points, camera, catalog), "auto"
 

@@ -33,6 +33,7 @@ from . import reasons
 from .camera import Camera, CameraError
 from .depth import (
     DepthError,
+    catalog_for_depth,
     check_mag_limit,
     choose_mag_limit,
     load_frame_catalog,
@@ -208,7 +209,9 @@ class Solver:
         identifier: any registered identifier (:mod:`mvdt_jax.identifiers`), used as it is; default
             :func:`frame_identifier` of the camera in ``mode`` (``"improved"``: MVDT-SI for frames through
             the cascade, or with ``lam`` references; ``"faithful"``: the paper).
-        catalog: ``"hipparcos"`` or ``"contest2019"``; mag_limit: the catalog depth (V) for hipparcos,
+        catalog: ``"hipparcos"`` (deeper than V = 8 it takes ``"gaia"``:
+            :func:`~mvdt_jax.depth.catalog_for_depth`), ``"gaia"`` or ``"contest2019"``; mag_limit: the
+            catalog depth (V) for hipparcos or gaia,
             or ``None``/``"auto"``: :func:`mvdt_jax.depth.choose_mag_limit` of the batch's median number
             of points (a database per depth, kept).
         seed: the identifier's random choices (MVDT-SI faithful mode: references when ``N > lam``).
@@ -269,7 +272,7 @@ class Solver:
         """``(Catalog, database)`` at ``mag_limit`` (kept in this process for the few last depths and
         identifier kinds; MVDT-SI's also on disk)."""
         try:
-            cat = load_frame_catalog(self.catalog, mag_limit)
+            cat = load_frame_catalog(catalog_for_depth(self.catalog, mag_limit), mag_limit)
         except DepthError as exc:
             raise FrameError(str(exc)) from None
         cache = self.database_cache if self.identifier.family == "mvdt" else None
@@ -279,7 +282,7 @@ class Solver:
         """The catalog depth for frames of ``counts`` points and the rule that chose it."""
         if self.mag_limit is not None:
             return self.mag_limit, "given"
-        if self.catalog != "hipparcos":
+        if self.catalog == "contest2019":
             return None, "fixed"
         return choose_mag_limit(int(np.median(counts)), self.camera, self.catalog)
 
@@ -390,7 +393,7 @@ class Solver:
         if self.refine and rejects:  # faithful mode stays the paper's: its labels as they are
             cams = self._refined(cams, xy, valid, cat)
         elapsed = time.perf_counter() - t0
-        context = dict(camera=self.camera, cat=cat, catalog=self.catalog, depth=depth, depth_rule=depth_rule,
+        context = dict(camera=self.camera, cat=cat, catalog=cat.name, depth=depth, depth_rule=depth_rule,
                        mode=mode, lam=lam, rejects_chance=rejects, time_s=elapsed / b,
                        fov_known=self._fov_known, use_brightness=self.use_brightness,
                        per_point=hypotheses_per_point(ident), alpha=alpha)
