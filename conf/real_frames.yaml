@@ -11,7 +11,7 @@ data_dir: null          # folders of frames; null = ../shared/data/real_frames (
 folders:                # per-folder settings, for frames without a .wcs (its FOV is used where there is one)
   esa_tetra3: {fov_deg: 11.4}   # tetra3's README: about 11.4 deg across the 1024 px width
 camera_fov_tolerance: 0.03      # frames of one folder and size whose FOVs differ by more are two cameras
-solvers: [mvdt-jax, tetra3rs, tetra3rs-ours, cedar-tetra3rs, cedar-ours, astrometry.net]
+solvers: [mvdt-jax, mvdt-jax-nofov, mvdt-jax-nobright, tetra3rs, tetra3rs-ours, cedar-tetra3rs, cedar-ours, astrometry.net]
 
 ours:                   # our path, as `python -m mvdt_jax identify IMAGE --fov F` runs it
   catalog: hipparcos

@@ -48,6 +48,8 @@ ROOT = Path(__file__).resolve().parents[1]
 log = logging.getLogger("real_frames")
 NEEDS = {
     "mvdt-jax": (),
+    "mvdt-jax-nofov": (),
+    "mvdt-jax-nobright": (),
     "tetra3rs": ("tetra3rs",),
     "tetra3rs-ours": ("tetra3rs",),
     "cedar-tetra3rs": ("tetra3rs", "cedar-solve"),
@@ -79,7 +81,15 @@ def extract_ours(image, cfg: dict):
     return np.asarray(c.xy_px, np.float64).reshape(-1, 2), np.asarray(c.flux, np.float64)
 
 
-def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0) -> tuple[list[dict], dict]:
+OURS_VARIANTS = {  # solver id -> what the variant changes in our path
+    "mvdt-jax": {},
+    "mvdt-jax-nofov": {"fov_known": False},  # the FOV not given: searched (the CLI without --fov)
+    "mvdt-jax-nobright": {"use_brightness": False},  # the chance test on the geometry alone
+}
+
+
+def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0, *, fov_known: bool = True,
+               use_brightness: bool = True) -> tuple[list[dict], dict]:
     """Our solver on frames of one camera: the solutions of one :class:`mvdt_jax.Solver` call for all of
     them (as the CLI solves the files of one camera), then each frame timed alone (one frame per call, as
     a tracker calls it).
@@ -87,7 +97,8 @@ def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0) -> tuple[list[
     ``frames``: ``(xy_px [K, 2] 0-based, flux [K] or None, name)``; ``camera``: ``fov_deg``, ``width_px``,
     ``height_px``; ``cfg["ours"]``: catalog, mag_limit (``auto``: the Solver's depth rule and retries),
     mode, parity. ``repeats > 0``: every frame solved that many times more after the batch (which
-    compiles) and ``solve_ms`` is their median.
+    compiles) and ``solve_ms`` is their median. ``fov_known=False``: the camera without its FOV (the
+    Solver searches it); ``use_brightness``: the Solver's option of that name.
     Returns one record per frame (:func:`experiments.real_frames_scoring.solver_record`, with the
     library's own solution under ``_solution`` for the overlay) and ``{"mag_limit", "first_call_s",
     "n_catalog_stars"}``."""
@@ -96,7 +107,7 @@ def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0) -> tuple[list[
 
     o = cfg["ours"]
     cam = Camera(width_px=int(camera["width_px"]), height_px=int(camera["height_px"]),
-                 fov_deg=float(camera["fov_deg"]), parity=o["parity"])
+                 fov_deg=float(camera["fov_deg"]) if fov_known else None, parity=o["parity"])
     fr = [
         Frame(
             np.array([str(i + 1) for i in range(len(xy))]),
@@ -109,7 +120,7 @@ def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0) -> tuple[list[
     counts = [len(f.xy_px) for f in fr] or [1]
     cap = max(16, 1 << (max(max(counts), 1) - 1).bit_length())
     solver = Solver(cam, catalog=o["catalog"], mag_limit=None if o["mag_limit"] == "auto" else o["mag_limit"],
-                    mode=o["mode"], capacity=cap)
+                    mode=o["mode"], capacity=cap, use_brightness=use_brightness)
     t0 = time.perf_counter()
     sols = solver.solve_many(fr)  # the first call compiles
     first_s = time.perf_counter() - t0
@@ -143,6 +154,7 @@ def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0) -> tuple[list[
                 "solved",
                 s["message"],
                 boresight_radec=wcs_boresight(sol.wcs, cam.width_px, cam.height_px),
+                fitted_fov_deg=s["attitude"]["fitted_fov_deg"],
                 label_xy_px=f.xy_px[k],
                 label_radec_deg=np.stack([sol.cat.ra_deg[idx], sol.cat.dec_deg[idx]], 1),
                 label_ids=lab[k],
@@ -297,24 +309,28 @@ def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tu
     for img in images:
         (xy, flux), ms = _timed(lambda img=img: extract_ours(img, cfg), reps)
         ours_in.append((xy, flux, ms))
-    if run["mvdt-jax"]:
+    for key, variant in OURS_VARIANTS.items():
+        if not run.get(key):
+            continue
         try:
             recs, info = solve_ours(
                 [(xy, fl, r["frame"]) for (xy, fl, _), r in zip(ours_in, rows, strict=True)],
                 camera,
                 cfg,
-                repeats=reps,
+                repeats=reps if key == "mvdt-jax" else 0,  # the variants' labels; the times are ours'
+                **variant,
             )
-            cam_info["ours"] = info
+            if key == "mvdt-jax":
+                cam_info["ours"] = info
             for rec, (_, _, ems), row in zip(recs, ours_in, rows, strict=True):
                 rec["extract_ms"] = ems
                 rec["total_ms"] = None if rec["solve_ms"] is None else ems + rec["solve_ms"]
-                row["solvers"]["mvdt-jax"] = rec
+                row["solvers"][key] = rec
         except Exception as exc:  # a library failure on this camera is reported, the run goes on
-            log.exception("mvdt-jax on %s", group.name)
+            log.exception("%s on %s", key, group.name)
             for row in rows:
-                row["solvers"]["mvdt-jax"] = absent("error", _one_line(exc))
-    st.done("mvdt-jax")
+                row["solvers"][key] = absent("error", _one_line(exc))
+        st.done(key)
 
     # tetra3rs: its extraction, its solver on its own and on our centroids
     t3 = peers.get("tetra3rs")

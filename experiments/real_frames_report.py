@@ -11,6 +11,8 @@ from experiments.tables import markdown_table, write_text
 # solver key -> how the tables name it
 SOLVERS = {
     "mvdt-jax": "mvdt-jax (`mj.Solver`, CLI defaults; sep centroids)",
+    "mvdt-jax-nofov": "mvdt-jax, FOV not given (searched 4-32°)",
+    "mvdt-jax-nobright": "mvdt-jax, chance test without brightness",
     "tetra3rs": "tetra3rs, its own extraction",
     "tetra3rs-ours": "tetra3rs's solver on our centroids",
     "cedar-tetra3rs": "cedar-solve on tetra3rs's centroids",
@@ -19,6 +21,8 @@ SOLVERS = {
 }
 SHORT = {
     "mvdt-jax": "mvdt-jax",
+    "mvdt-jax-nofov": "ours, FOV not given",
+    "mvdt-jax-nobright": "ours, no brightness",
     "tetra3rs": "tetra3rs",
     "tetra3rs-ours": "tetra3rs on ours",
     "cedar-tetra3rs": "cedar on tetra3rs's",

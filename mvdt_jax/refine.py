@@ -6,13 +6,18 @@ relabel accepts up to ``match_cap_arcsec``): on a wide lens the edge stars sit p
 pinhole puts them, and a faint catalog star beside a detected one can take its label. Here, per frame:
 
 1. the camera is fitted with radial distortion (:func:`mvdt_jax.distortion.fit_attitude_distorted`, the
-   terms the stars determine; none on a narrow field or with few stars) to the labelled points;
-2. the catalog stars within the frame's circumscribed circle are projected through it, and each point
+   terms the stars determine; none on a narrow field or with few stars) to the labelled points, once
+   more without any label far off the others' camera (:data:`OUTLIER_K`);
+2. every point is labelled again, loosely (within ``clip(MATCH_K * rms, MATCH_MIN_PX, LOOSE_MAX_PX)``
+   pixels of the catalog star the camera puts nearest, one-to-one): the edge stars a pinhole missed come
+   in, a label the identifier got wrong goes, and the camera is fitted again with them -- now the edges
+   determine the distortion;
+3. the catalog stars within the frame's circumscribed circle are projected through it, and each point
    takes the star nearest to it when (a) it lies within ``clip(MATCH_K * rms, MATCH_MIN_PX,
    MATCH_MAX_PX)`` pixels, (b) the point is that star's nearest point too (one-to-one), and (c) no other
    star of comparable brightness (within :data:`BLEND_MAG`) lies within :data:`BLEND_FACTOR` times that
    radius: such a point may be a blend of both, and is left unlabelled rather than given either;
-3. the camera is fitted again to those labels: the reported camera, rays and residuals.
+4. the camera is fitted again to those labels: the reported camera, rays and residuals.
 
 Shapes: ``B`` frames of ``N`` (padded) points, ``S`` catalog candidates per frame (padded to a power of
 two, so that few shapes compile). Pixels are the frame the identifier solved (a mirrored solution's
@@ -20,6 +25,8 @@ y flipped), 0-based.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import jax
 import numpy as np
@@ -30,6 +37,9 @@ from .distortion import fit_attitude_distorted, project_catalog_distorted
 MATCH_K = 4.0  # match radius: this many times the fit's RMS ...
 MATCH_MIN_PX = 1.0  # ... clipped to [MATCH_MIN_PX, MATCH_MAX_PX] pixels: centroids of real frames
 MATCH_MAX_PX = 3.0  # scatter by a fraction of a pixel, and a star further off is not this one
+LOOSE_MAX_PX = 8.0  # step 2's radius at most: an unmodelled lens moves the edge stars a few pixels
+OUTLIER_K = 5.0  # step 1: a label whose residual exceeds this many times the median ...
+OUTLIER_MIN_PX = 3.0  # ... and this many pixels is dropped before the first fit is used
 BLEND_FACTOR = 2.0  # another star within this many match radii ...
 BLEND_MAG = 1.5  # ... and less than this much fainter than the nearest: the point may be a blend
 DISTORTION_TERMS = 2  # the terms asked for (the fit keeps those the stars determine)
@@ -46,6 +56,18 @@ def refine_frames(xy, valid, labels, cat, *, width, height, centre, fit_centre: 
     labels and the J2000 ray of every point."""
     xy = np.asarray(xy, np.float32)
     att = _fit(xy, labels, cat, width, height, centre, fit_centre)
+    # a label far off the camera of the others is not trusted even for a first fit (least squares follow it)
+    res_px = np.asarray(att.residual_arcsec) / np.asarray(att.plate_scale_arcsec)[:, None]
+    with warnings.catch_warnings():  # a frame without labels has no median: NaN, as meant
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(np.where(labels >= 0, res_px, np.nan), axis=1, keepdims=True)
+    outlier = (labels >= 0) & (res_px > np.maximum(OUTLIER_MIN_PX, OUTLIER_K * np.nan_to_num(med)))
+    if outlier.any():
+        labels = np.where(outlier, -1, labels)
+        att = _fit(xy, labels, cat, width, height, centre, fit_centre)
+    loose = relabel_frames(xy, valid, att, cat, width, height, max_px=LOOSE_MAX_PX, blends=False)
+    loose = np.where((loose >= 0).sum(1, keepdims=True) >= 3, loose, labels)  # too few: keep the first
+    att = _fit(xy, loose, cat, width, height, centre, fit_centre)
     new = relabel_frames(xy, valid, att, cat, width, height)
     att = _fit(xy, new, cat, width, height, centre, fit_centre)
     rays = np.asarray(_rays(att, xy), np.float64)
@@ -70,8 +92,11 @@ def _project(att, uv):
     return project_catalog_distorted(att, uv)
 
 
-def relabel_frames(xy, valid, att, cat, width, height) -> np.ndarray:
-    """Step 2 of the module docstring for every frame: labels ``[B, N]`` (catalog ids, -1 none)."""
+def relabel_frames(xy, valid, att, cat, width, height, *, max_px: float = MATCH_MAX_PX,
+                   blends: bool = True) -> np.ndarray:
+    """Steps 2 and 3 of the module docstring for every frame: labels ``[B, N]`` (catalog ids, -1 none),
+    within ``clip(MATCH_K * rms, MATCH_MIN_PX, max_px)``; ``blends``: leave a possible blend
+    unlabelled."""
     att_h = jax.device_get(att)
     b, n = xy.shape[:2]
     bore = np.asarray(att_h.rotation, np.float64)[:, :, 2]  # [B, 3]
@@ -89,7 +114,7 @@ def relabel_frames(xy, valid, att, cat, width, height) -> np.ndarray:
     ok = ok & (cand >= 0) & (pxy[..., 0] >= -0.5) & (pxy[..., 0] <= width - 0.5) & (pxy[..., 1] >= -0.5) \
         & (pxy[..., 1] <= height - 0.5)
     rms_px = np.asarray(att_h.rms_arcsec, np.float64) / np.asarray(att_h.plate_scale_arcsec, np.float64)
-    tol = np.clip(MATCH_K * np.nan_to_num(rms_px, nan=MATCH_MAX_PX), MATCH_MIN_PX, MATCH_MAX_PX)  # [B]
+    tol = np.clip(MATCH_K * np.nan_to_num(rms_px, nan=max_px), MATCH_MIN_PX, max_px)  # [B]
     mags = np.where(cand >= 0, np.asarray(cat.magnitudes)[np.maximum(cand, 0)], np.inf)
     d = np.hypot(xy[:, :, None, 0] - pxy[:, None, :, 0], xy[:, :, None, 1] - pxy[:, None, :, 1])  # [B, N, S]
     d = np.where(valid[:, :, None] & ok[:, None, :], d, np.inf)
@@ -99,6 +124,6 @@ def relabel_frames(xy, valid, att, cat, width, height) -> np.ndarray:
     m1 = np.take_along_axis(mags, j, 1)
     # another star near the point, not much fainter than the nearest: a blend may have moved the centroid
     rival = (d <= BLEND_FACTOR * tol[:, None, None]) & (mags[:, None, :] < m1[..., None] + BLEND_MAG)
-    rival &= np.arange(s)[None, None, :] != j[..., None]
+    rival &= (np.arange(s)[None, None, :] != j[..., None]) & blends
     keep = valid & mutual & (d1 <= tol[:, None]) & ~rival.any(2) & np.asarray(att_h.ok)[:, None]
     return np.where(keep, np.asarray(cat.ids)[np.maximum(np.take_along_axis(cand, j, 1), 0)], -1)
