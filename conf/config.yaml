@@ -16,7 +16,7 @@ defaults:
 fov: 12              # square field side in degrees (> 0); the paper uses 12 and 16 (20 for real maps)
 lambda: N            # reference stars per map: an integer >= 1, or N (every star)
 mode: faithful       # faithful | improved
-protocol: paper      # paper | sensor (SPEC "Simulation protocols") | camera (mvdt_jax/data/camera/, grid=depth)
+protocol: paper      # paper | sensor (docs/ALGORITHM.md §5) | camera (mvdt_jax/data/camera/, grid=depth)
 sky_mag: 9.0         # protocol=camera: the sky the camera sees, Hipparcos to this V
 n_maps: 1000         # simulated maps per cell
 batch_size: 250      # maps per identify call (fixed shape: one compilation per run)

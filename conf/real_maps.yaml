@@ -6,7 +6,7 @@
 defaults:
   - _self_
 
-# map name -> field of view (square side, deg) and frame width (px): SPEC "Data" / the contest's attachment 1
+# map name -> field of view (square side, deg) and frame width (px): docs/ALGORITHM.md §2 / the contest's attachment 1
 frames:
   xingtu01: {fov: 12.0, width_px: 512}
   xingtu02: {fov: 12.0, width_px: 512}

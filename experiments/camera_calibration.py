@@ -212,7 +212,7 @@ def write_table(out: Path, cams: list, env: dict, sims: list | None = None,
                      f"{100 * c['fraction_near_no_hipparcos_star']:.0f} % | {c['detect_mag50']:.2f}, "
                      f"{c['detect_width_mag']:.2f} | {c['centroid_rms_px']:.3f} |")
     if sims:
-        lines += ["", "Simulated beside measured (`protocol=camera`, the presets of `conf/camera/`, "
+        lines += ["", "Simulated beside measured (`protocol=camera`, the presets of `mvdt_jax/data/camera/`, "
                   f"{sims[0]['n_frames']} frames each, every detection kept; detections per frame as "
                   "median (5th–95th percentile)):", "",
                   "| camera | | detections / frame | in catalog at V <= "

@@ -123,7 +123,7 @@ def preset_recommendations(df: pd.DataFrame) -> dict:
 
 
 def write_recommendations(df: pd.DataFrame, path: Path) -> Path | None:
-    """``mvdt_jax/data/recommended_depth.json``: what ``mvdt_jax.solve.recommended_mag_limit`` (the CLI's
+    """``mvdt_jax/data/recommended_depth.json``: what ``mvdt_jax.depth.recommended_mag_limit`` (the CLI's
     ``--mag-limit auto``) reads for a frame of a preset camera's size and FOV."""
     import json
 
@@ -200,8 +200,8 @@ def build_camera_report(results_dir="results") -> list[Path]:
     written = []
     lines = ["# Camera protocol: map success over catalog depth x detection limit", "",
              "Regenerate: MVDT-SI `python experiments/sweep.py -m protocol=camera catalog=hipparcos "
-             "grid=depth mode=faithful,improved [camera=...]` (conf/camera/, conf/grid/depth.yaml); the "
-             "baselines and peers on the same frames `python experiments/compare.py protocols=[camera] "
+             "grid=depth mode=faithful,improved [camera=...]` (mvdt_jax/data/camera/, conf/grid/depth.yaml); "
+             "the baselines and peers on the same frames `python experiments/compare.py protocols=[camera] "
              "algorithms=[gmv,pyramid,tetra3rs]` and `... algorithms=[cedar] peer_orders=[brightest]` "
              "(† = given the true plate scale; the peers get the FOV and, brightest first, the frames' "
              "fluxes). Then `python experiments/camera_report.py`. Rows: the guide "

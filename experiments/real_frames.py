@@ -17,9 +17,9 @@ frame, each solver of ``solvers`` runs:
 All get the camera's FOV (from the frames' ``.wcs``, else ``folders.<name>.fov_deg``). Each answer is
 scored by :mod:`experiments.real_frames_scoring` (wrong solutions, wrong labels, boresight error
 against the truth WCS, SIP included; agreement between solvers where there is no truth). Times are
-this machine's, medians of ``repeats`` after compilation, measured in this run. Cheap checks of ours
-kept from the earlier experiment: random point sets and mirrored frames (each one identified is a false
-positive) and the FOV off by a few percent (same labels) or by a wrong factor (not identified).
+this machine's, medians of ``repeats`` after compilation, measured in this run. Cheap checks of ours:
+random point sets and mirrored frames (each one identified is a false positive) and the FOV off by a
+few percent (same labels) or by a wrong factor (not identified).
 Writes ``summary.md``, ``summary.json`` and an overlay per frame (ours, ``<folder>/<stem>.png``) to
 ``out_dir``.
 """

@@ -3,10 +3,12 @@
     python experiments/real_maps.py                                   # all eight -> results/real/
     python experiments/real_maps.py maps=[xingtu01,xingtu03] out_dir=/tmp/real peer=none
 
-The contest maps (``xingtu01..08``, centroids only, no magnitudes, no answer key; FOV and frame size per
-SPEC: 12 deg / 512 px for 01-06, 20 deg / 1024 px for 07-08; y grows downwards) go through the same
+The contest maps (``xingtu01..08``, centroids only, no magnitudes, no answer key; FOV and frame size as
+the data set declares them: 12 deg / 512 px for 01-06, 20 deg / 1024 px for 07-08; y grows downwards;
+docs/ALGORITHM.md §2) go through the same
 code as ``python -m mvdt_jax identify`` (:class:`mvdt_jax.Solver`), with the parity, frame
-and optical centre the data set declares (:mod:`mvdt_jax.contest`: a mirrored data set, SPEC "Parity").
+and optical centre the data set declares (:mod:`mvdt_jax.contest`: a mirrored data set,
+docs/ALGORITHM.md §3.1).
 With no answer key, every map is checked on its own evidence:
 
 - **residuals**: the identified catalog stars, projected through the camera fitted to them (optical

@@ -46,7 +46,7 @@ from experiments.tables import write_text as _write_text
 ROOT = Path(__file__).resolve().parents[1]
 
 # ----------------------------------------------------------------------------------------------
-# The paper's published numbers (Sun & Zhou 2020, Sensors 20(4):1027; transcribed in SPEC.md).
+# The paper's published numbers (Sun & Zhou 2020, Sensors 20(4):1027; the same in docs/ALGORITHM.md §10.1).
 # Tables 1 (12 deg) and 2 (16 deg): accuracy %, identification time s per map, storage MB.
 PAPER_TABLES_1_2 = {
     12.0: {"GMV": (92.97, 0.758, 1.31), "STOD": (91.26, 0.415, 1.40), "SISS": (99.08, 0.420, 1.70),
@@ -242,10 +242,10 @@ def _acc_cell(r, bold: bool = False) -> str:
 
 def _markdown_clean(t: pd.DataFrame, fov_deg: float, number: int, prov: str) -> str:
     head = (f"# Table {number}: ideal case (σ = φ = 0), FOV {fov_deg:g}° × {fov_deg:g}°\n\n"
-            f"Ours: paper protocol (SPEC), one record per row; the paper's rows and our faithful and "
-            f"improved rows (configuration variants are in `ablation.md`); accuracy = star accuracy with its "
-            f"Wilson 95 % interval; storage = bytes that matching needs, MB = 10⁶ B. Paper: {PAPER_REF}, "
-            f"Table {number}. {BOLD_NOTE} {TIMING_NOTE} {prov}.\n\n")
+            f"Ours: paper protocol (docs/ALGORITHM.md §5), one record per row; the paper's rows and our "
+            f"faithful and improved rows (configuration variants are in `ablation.md`); accuracy = star "
+            f"accuracy with its Wilson 95 % interval; storage = bytes that matching needs, MB = 10⁶ B. "
+            f"Paper: {PAPER_REF}, Table {number}. {BOLD_NOTE} {TIMING_NOTE} {prov}.\n\n")
     header = ["algorithm", "maps", "accuracy % (ours)", "accuracy % (paper)", "storage MB (ours)",
               "storage MB (paper)", "map success %", "wrong-ID %"]
     rows = []
@@ -468,7 +468,7 @@ def plot_fig9(d: pd.DataFrame, fov_deg: float, path: Path) -> Path:
 # ----------------------------------------------------------------------------------------------
 # Improved mode: faithful beside improved, the ablation, the sensor protocol
 
-WRONG_BAR = 0.001  # issue 4: wrong-ID rate <= 0.1 %
+WRONG_BAR = 0.001  # the improved mode's bar: wrong-ID rate <= 0.1 %
 ABLATION_SWITCHES = {  # algorithm.options key -> what turning it off means (see MVDTConfig)
     "reference": "centre-first references off (random)",
     "n_cand": "top-k candidates off (k = 1)",
@@ -531,11 +531,11 @@ def _markdown_improved(t: pd.DataFrame, prov: str) -> str:
     text = ("# Faithful and improved MVDT-SI, σ false and φ missing stars\n\n"
             "Paper protocol, contest catalog, star accuracy % (improved: Wilson 95 % interval in brackets), "
             "map success % (every true star labelled correctly, no false star labelled) and wrong-ID rate % "
-            "(labelled points whose label is wrong) of the improved mode. The bar (issue 4): improved ≥ the "
-            f"paper's number with wrong-ID ≤ {100 * WRONG_BAR:g} %. The paper's number: Table 3 for λ=N; for "
-            "λ=10 its Tables 1/2 clean value, and, where it gives none (false or missing stars), Table 3's "
-            "λ=N value. Bold: the highest of the paper's, the faithful and the improved star accuracy in a "
-            "row (all that are equal to two decimals); a cell that misses the bar says **no**. "
+            "(labelled points whose label is wrong) of the improved mode. The bar it is held to: improved ≥ "
+            f"the paper's number with wrong-ID ≤ {100 * WRONG_BAR:g} %. The paper's number: Table 3 for λ=N; "
+            "for λ=10 its Tables 1/2 clean value, and, where it gives none (false or missing stars), Table "
+            "3's λ=N value. Bold: the highest of the paper's, the faithful and the improved star accuracy in "
+            "a row (all that are equal to two decimals); a cell that misses the bar says **no**. "
             f"{TIMING_NOTE} {prov}.\n")
     if t.empty:
         return text + "\nNo improved-mode records yet.\n"
@@ -651,11 +651,12 @@ def table_sensor(df: pd.DataFrame) -> pd.DataFrame:
 
 def _markdown_sensor(t: pd.DataFrame, prov: str) -> str:
     text = ("# Sensor protocol: map success and wrong-ID rate\n\n"
-            "Sensor protocol (SPEC): random boresight and roll, square FOV on a 1024 × 1024 px grid, 0.5 px "
-            "centroid noise, stars closer than 2 px merged, σ false stars, φ missing stars; the optical "
-            "centre (frame centre) is given, the focal length is not. Map success % with its Wilson 95 % "
-            "interval; wrong-ID rate % (upper bound of its interval in brackets); star accuracy %. The bar "
-            "(issue 4): LOST's pyramid identifies 98.5–100 % of such maps with no wrong answers. Nothing is "
+            "Sensor protocol (docs/ALGORITHM.md §5): random boresight and roll, square FOV on a 1024 × 1024 "
+            "px grid, 0.5 px centroid noise, stars closer than 2 px merged, σ false stars, φ missing stars; "
+            "the optical centre (frame centre) is given, the focal length is not. Map success % with its "
+            "Wilson 95 % interval; wrong-ID rate % (upper bound of its interval in brackets); star accuracy "
+            "%. The bar, a standard lost-in-space identifier's: LOST's pyramid identifies 98.5–100 % of such "
+            "maps with no wrong answers. Nothing is "
             f"bold: the paper gives no sensor-protocol numbers. {TIMING_NOTE} {prov}.\n")
     if t.empty:
         return text + "\nNo sensor-protocol records yet.\n"

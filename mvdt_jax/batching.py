@@ -221,8 +221,8 @@ def hypothesis_sub_chunk(s: int, chunk: int) -> int:
     to ``SUB_CHUNK_FROM`` points, then the largest power of two <= ``SUB_CHUNK_AREA / s**2`` that divides
     ``chunk`` (at least 1). The kernel's intermediates grow as ``s**2`` per map (``2s`` hypotheses, each
     verified against ``s`` points); once they outgrow the cache, fewer maps at once run faster. The
-    A/B measurements behind the area are in docs/ALGORITHM.md §11; labels are identical
-    (experiments/ab/labels.py).
+    area was chosen by interleaved A/B timings (experiments/ab/timing.py; docs/ALGORITHM.md §11); labels
+    are identical (experiments/ab/labels.py).
     """
     if s <= SUB_CHUNK_FROM:
         return chunk

@@ -4,7 +4,7 @@ did not decide the map (the identifier :class:`mvdt_jax.Cascade`).
 Improved mode with ``lam=None`` makes every point a reference (``2 N`` views, each with its window and
 skip candidates) and verifies the ``verify_top`` hypotheses with the smallest feature distance. Most
 maps are decided by the hypotheses of the few references nearest the frame centre, so
-:func:`identify_cascade` runs
+:func:`run_cascade` runs
 
 1. **stage 1** -- improved mode with ``stage1_lam`` references (``reference="centre"``) and
    ``stage1_verify_top`` verified hypotheses, for the whole batch, in one kernel with step 2
@@ -20,9 +20,9 @@ maps are decided by the hypotheses of the few references nearest the frame centr
    the full path's: both start the same camera-fit / relabel iteration from a different correct
    hypothesis, and where it has converged the start no longer matters; where it has not (a first fit
    from few labels), the full path's labels are the ones reported;
-3. **stage 2** -- the undecided maps, gathered with host-side index arrays into a padded batch whose
-   size is a power of two (at least ``min_bucket``: few shapes compile, no per-map Python), run through
-   full ``lam=None`` improved mode; the results are scattered back in input order.
+3. **stage 2** -- the undecided maps, gathered with host-side index arrays into a padded batch of one
+   of a few sizes (:func:`stage2_bucket`, multiples of ``min_bucket``: few shapes compile, no per-map
+   Python), run through full ``lam=None`` improved mode; the results are scattered back in input order.
 
 The result is a :class:`~mvdt_jax.Solution` exactly as improved mode's :class:`~mvdt_jax.MVDT` returns it,
 with :class:`CascadeStats` (which stage decided each map) as its ``detail``.
@@ -87,7 +87,8 @@ class CascadeConfig:
     the default fit, so an undecided map's camera is the un-cascaded path's to float32 rounding and its
     labels are too except where that rounding moves a point across the relabel radius (the bench counts
     such maps: ``results/tables/cascade.md``); ``False``: stage 2 is improved mode bit for bit;
-    min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to a power of two >= it);
+    min_bucket: the smallest stage-2 batch (stage 2 pads the undecided maps to one of the sizes of
+    :func:`stage2_bucket`, multiples of it);
     stage2_buckets: stage 2's size buckets (:class:`RunOptions`; ``None``: the improved identifier's run
     options'; they win where they set ``buckets``). The undecided maps are mostly the small ones, so they
     gain from a finer ladder than the whole batch does (docs/CASCADE.md).

@@ -4,8 +4,8 @@ database's own options (depth, skip ranks) are :func:`mvdt_jax.build_database`'s
 :class:`mvdt_jax.MVDT` carries its ``skip_ranks``).
 
 Run options change how many maps are vectorised at once and which compiled kernel runs them, not
-what is computed for a map (the check of improved-mode labels across chunk widths: docs/ALGORITHM.md
-§11).
+what is computed for a map (improved mode's float32 camera fit can round differently at another chunk
+width or bucket, which can move a label in a rare map: docs/ALGORITHM.md §11).
 """
 
 from __future__ import annotations
@@ -36,11 +36,12 @@ class MVDTConfig:
     match_cap_arcsec: the relabel radius clip(match_k * rms, floor, cap); skip: also match every view
     against the guide stars' one-missing-neighbour views (``database.SKIP_PATTERNS``), skip_window
     candidates per search, for references whose catalog neighbour lies outside the map or is missing;
-    max_focal_error: with ``identify(..., focal=f)``, reject a solution whose fitted focal length is
-    off ``f`` by more than this fraction. fast_first_fit: with a known optical centre, the first camera
-    fit (from the winning hypothesis' labels, before the first relabel) by
-    ``fit_attitude_one(..., fast=True)`` -- the same optimum to float32 rounding at a third of the cost,
-    not bit-identical (the cascade sets it; improved mode itself keeps the default fit).
+    max_focal_error: with a camera whose focal length ``f`` is known (:attr:`mvdt_jax.Camera.focal`),
+    reject a solution whose fitted focal length is off ``f`` by more than this fraction.
+    fast_first_fit: with a known optical centre, the first camera fit (from the winning hypothesis' labels,
+    before the first relabel) by ``fit_attitude_one(..., fast=True)`` -- the same optimum to float32 rounding
+    at a third of the cost, not bit-identical (the cascade sets it; improved mode itself keeps the default
+    fit).
     fast_refine_fit: ... and the same fast fit for the fits after each relabel (the reported camera).
     """
 
@@ -67,7 +68,7 @@ class MVDTConfig:
     skip: bool = False
     skip_window: int = 256
     max_focal_error: float = 0.05
-    known_centre: bool = False  # set by identify() when an optical centre is given (it needs one)
+    known_centre: bool = False  # set when the camera's optical centre is given (it needs one)
     fast_first_fit: bool = False
     fast_refine_fit: bool = False
 

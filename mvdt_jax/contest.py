@@ -1,10 +1,10 @@
 """The contest2019 star maps as a data set: where they are, their frames, and their parity.
 
-The eight maps (``xingtu01..08``, SPEC "Data") are synthetic and **mirrored**: they are the mirror image
-of what a camera records (SPEC "Parity"), and are identified only with ``parity="mirrored"``. This
-module is where that is declared: every loader of the maps (the CLI, ``experiments/real_maps.py``)
-takes the parity from here, and the library's defaults stay those of physical camera frames. The
-optical centre the committed contest results were made with is ``(W/2, W/2)``.
+The eight maps (``xingtu01..08``, docs/ALGORITHM.md §2) are synthetic and **mirrored**: they are the mirror
+image of what a camera records (docs/ALGORITHM.md §3.1), and are identified only with ``parity="mirrored"``.
+This module is where that is declared: every loader of the maps (the CLI, ``experiments/real_maps.py``) takes
+the parity from here, and the library's defaults stay those of physical camera frames. The optical centre the
+committed contest results were made with is ``(W/2, W/2)``.
 """
 
 from __future__ import annotations

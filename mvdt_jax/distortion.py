@@ -41,8 +41,8 @@ corners by tens of pixels while fitting the stars no better. ``ok``, ``rms_arcse
 ``residual_arcsec`` mean what they mean in :class:`mvdt_jax.attitude.Attitude` (the rays are the
 undistorted ones).
 
-The plain fit is untouched: :func:`mvdt_jax.attitude.fit_attitude_one` (what the identification kernels
-call) gives the same bits as before. :func:`mvdt_jax.attitude.camera_rays`,
+The plain fit is not changed by this module: :func:`mvdt_jax.attitude.fit_attitude_one` (what the
+identification kernels call) gives the same bits with or without it. :func:`mvdt_jax.attitude.camera_rays`,
 :func:`~mvdt_jax.attitude.pixels_to_rays` and :func:`~mvdt_jax.attitude.project_catalog` apply the
 distortion when given a :class:`DistortedAttitude`.
 """

@@ -1,6 +1,6 @@
 """Projection and frames: unit vectors, tangent bases, gnomonic projection, rotations.
 
-Conventions (SPEC "Notation"):
+Conventions (docs/ALGORITHM.md, "Notation" and §3):
 - unit vectors are ``[..., 3]`` in the ICRS/J2000 equatorial frame;
 - the tangent basis about a centre ``c`` is ``(e1, e2, c)``, right-handed, with ``e1`` pointing east
   (increasing RA) and ``e2`` north; at the poles ``e1`` falls back to the +x direction;

@@ -1,4 +1,4 @@
-"""Accuracy metrics (SPEC "Metrics"), masked so that padding never counts, with Wilson intervals.
+"""Accuracy metrics (docs/ALGORITHM.md §10), masked so that padding never counts, with Wilson intervals.
 
 - star accuracy (the paper's "identification accuracy"): correct labels / observed points, a false
   star being correct only when labelled -1;

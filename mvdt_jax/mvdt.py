@@ -182,7 +182,7 @@ def _window_search(f, f_ok, table_by_sum, sums, order, edges, window: int, n_can
     pos = jnp.searchsorted(sums, l_f)
     lo = jnp.clip(pos - w // 2, 0, k - w)
     # eq. 6 accumulated one feature row at a time: each term is a [Q, W] slice that XLA fuses with the
-    # sum, where a [Q, C, W] slice would materialise the whole window first (docs/ALGORITHM.md §11)
+    # sum, where a [Q, C, W] slice would materialise the whole window first (docs/ALGORITHM.md §6.4)
     d = jnp.zeros((f.shape[0], w), f.dtype)
     for c in range(table_by_sum.shape[0]):
         h_c = jax.vmap(lambda start, row=table_by_sum[c]: jax.lax.dynamic_slice_in_dim(row, start, w))(lo)

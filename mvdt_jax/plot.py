@@ -2,7 +2,7 @@
 catalog around the solved boresight, or -- with the image -- both drawn over the image itself.
 
 Pixel axes are those of the frame (x = column to the right, y = row downwards, as the image is shown);
-a mirrored data set (SPEC "Parity") is drawn as given, its catalog stars mirrored with it.
+a mirrored data set (docs/ALGORITHM.md §3.1) is drawn as given, its catalog stars mirrored with it.
 """
 
 from __future__ import annotations

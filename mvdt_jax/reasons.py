@@ -1,5 +1,5 @@
 """Why a map was or was not identified: one small integer per map, the same codes for every solver
-(:mod:`mvdt_jax.solvers`).
+(:mod:`mvdt_jax.identifiers`).
 
 The codes are ordered as the tests run: a map that failed several tests carries the first it failed.
 """

@@ -1,6 +1,6 @@
 """Batched star-map simulators, jit-compiled and keyed (same key -> same maps).
 
-Protocols (SPEC "Simulation protocols"):
+Protocols (docs/ALGORITHM.md §5):
 - ``paper`` (Section 5.2): centre on a uniformly drawn guide star; the map is every guide star
   within ``r_max`` of it on its tangent plane; scale by U(1, 5); drop ``phi`` random stars; add
   ``sigma`` false stars uniform in the circle of radius ``r_max``; rotate by U(0, 2 pi); shuffle.
@@ -10,8 +10,8 @@ Protocols (SPEC "Simulation protocols"):
   horizontal field ``fov_deg`` on a ``width_px`` x ``height_px`` pixel grid (square by default), the
   optical axis at the frame centre; pixel coordinates from the top-left corner, x to the right, y
   growing downwards, looking out along the boresight: a physical camera image (parity
-  ``"physical"``, SPEC "Parity"), not its mirror image; the frame spans ``[0, W) x [0, H)`` with the
-  optical axis at ``(W/2, H/2)`` (pass that as ``optical_centre``); Gaussian centroid noise
+  ``"physical"``, docs/ALGORITHM.md §3.1), not its mirror image; the frame spans ``[0, W) x [0, H)`` with
+  the optical axis at ``(W/2, H/2)`` (the maps' ``camera`` says so); Gaussian centroid noise
   ``noise_px``; stars closer than ``merge_px`` merged into the brighter (flux-weighted centroid, the
   brighter id; chains followed, so a star's flux always ends in a kept blob); ``phi`` missing stars;
   ``sigma`` false stars uniform in the frame.

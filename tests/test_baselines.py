@@ -409,7 +409,8 @@ def test_compare_tiny_run_writes_records_tables_and_figure(tmp_path):
     written = compare.write_outputs(tmp_path)
     md = (tmp_path / "tables" / "compare_fov12.md").read_text()
     assert "Pyramid †" in md and "paper protocol" in md and "sensor protocol" in md
-    # no times: the cells and algorithms ran at different times (issue 15); perf.md has them
+    # no times: the cells and algorithms ran at different times, so their times do not compare (perf.md
+    # has times measured in one run)
     heads = [ln for ln in md.splitlines() if ln.startswith("| algorithm")]
     assert heads and not any("time" in h or "latency" in h for h in heads)
     assert "No time or latency column" in md and "`perf.md`" in md

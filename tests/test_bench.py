@@ -169,7 +169,7 @@ def test_helpers():
 
 def test_summary_has_the_cascade_targets():
     """perf.md's summary pairs the default cascade with tetra3rs on the same frames (same FOV and note)
-    and judges issue 14's targets from the rows, not from constants: a ratio under 2 and a map success
+    and judges the cascade's targets from the rows, not from constants: a ratio under 2 and a map success
     under tetra3rs's are "no", the latency is judged against 0.2 ms."""
     res = perf.Results()
     note = "sigma=2 phi=2"

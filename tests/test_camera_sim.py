@@ -180,7 +180,7 @@ def test_projection_agrees_with_astropy_wcs(db, sky):
         i = sky.index_of(truth[b][sel])
         px, py = w.all_world2pix(ra[i], dec[i], 0)
         worst = max(worst, float(np.max(np.hypot(px - xy[b, sel, 0], py - xy[b, sel, 1]))))
-        # the frame is right-handed: north up leaves east on the left (SPEC "Parity")
+        # the frame is right-handed: north up leaves east on the left (docs/ALGORITHM.md §3.1)
         assert np.linalg.det(w.wcs.cd) > 0
     assert worst < 1e-3
 
@@ -266,7 +266,7 @@ def test_merge_chains_and_adds_flux():
 
 def test_sensor_merge_follows_chains():
     """The sensor protocol's merge: a chain A-B-C (C within merge_px of B only) is one blob at A's slot
-    holding all three fluxes; before, C went to B's blob, which B's own absorption dropped."""
+    holding all three fluxes (C must not go to B's blob, which B's own absorption drops)."""
     from mvdt_jax.simulate import merge_into_brighter
 
     pos = np.array([[10.0, 10], [11.5, 10], [13.0, 10], [50, 50], [50.5, 51], [80, 20]], np.float32)

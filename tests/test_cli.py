@@ -382,8 +382,8 @@ def test_compilation_cache_dir(monkeypatch, tmp_path):
 
 @pytest.mark.slow
 def test_cli_keeps_compiled_kernels_between_runs(tmp_path):
-    """A run writes XLA's compiled kernels to the cache folder (a second run loads them: about 2x faster
-    start-up here, docs/CLI.md); ``--no-cache`` writes nothing."""
+    """A run writes XLA's compiled kernels to the cache folder (a second run loads them instead of
+    compiling, docs/CLI.md); ``--no-cache`` writes nothing."""
     import os
 
     env = {**os.environ, "MVDT_JAX_CACHE_DIR": str(tmp_path / "cache")}

@@ -1,6 +1,6 @@
 # @package _global_
-# The corners of Table 3's block, sigma x phi in {0,2}^2 (4 cells): the sensor-protocol grid of
-# issue 4 and the cells of the improved-mode ablation.
+# The corners of Table 3's block, sigma x phi in {0,2}^2 (4 cells): the sensor-protocol grid
+# (results/tables/sensor.md) and the cells of the improved-mode ablation.
 sigma: [0, 2]
 phi: [0, 2]
 cells: product

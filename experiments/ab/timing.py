@@ -75,8 +75,8 @@ def main(argv=None):
     cat = old.load_catalog()
     dbs = [m.build_database(cat, args.fov) for m in (old, new)]
     sensor = dict(width_px=1024, noise_px=0.5) if args.protocol == "sensor" else {}
-    # B's frames: physical (SPEC "Parity"), which every version takes as they are (older ones with their
-    # default y_down=False, newer ones with their default parity)
+    # B's frames: physical (docs/ALGORITHM.md §3.1), which every version takes as they are (older ones
+    # with their default y_down=False, newer ones with their default parity)
     sim = new.simulate(dbs[1], 1000, args.maps, protocol=args.protocol, sigma=0, phi=0, **sensor)
     xy, valid = np.asarray(sim.xy), np.asarray(sim.valid)
     n = min(xy.shape[1], max(8, 8 * math.ceil(int(valid.sum(1).max()) / 8)))

@@ -226,7 +226,7 @@ def observed_geometry(
     (focal length in pixels, ``[B]`` or scalar), ``width_px`` and ``height_px`` (default: a
     square frame; the boresight at its centre ``(W/2, H/2)``). ``parity``: ``"physical"`` (a camera
     image, x right and rows down, or a right-handed plane) or ``"mirrored"`` (its mirror image,
-    flipped here; SPEC "Parity").
+    flipped here; docs/ALGORITHM.md §3.1).
     ``tol`` defaults to 1e-5 rad (paper) or 2 px / f (sensor); ``match_tol`` to 1.5 x tol.
     """
     xy = np.asarray(xy, dtype=np.float64)

@@ -33,7 +33,7 @@ class PeerResult(NamedTuple):
 
 
 def check_parity(parity: str) -> None:
-    """Raise ``ValueError`` unless ``parity`` is ``"physical"`` or ``"mirrored"`` (SPEC "Parity")."""
+    """Raise ``ValueError`` unless ``parity`` is ``"physical"`` or ``"mirrored"`` (docs/ALGORITHM.md §3.1)."""
     if parity not in ("physical", "mirrored"):
         raise ValueError(f"parity must be 'physical' or 'mirrored', got {parity!r}")
 
