@@ -417,7 +417,7 @@ class Solver:
         centre = None if centre is None else np.asarray(centre, np.float32)[None, :] * flip
         att, labels, rays = refine_frames(xy_fit, valid, labels, cat, width=self.camera.width_px,
                                           height=self.camera.height, centre=centre,
-                                          fit_centre=centre is None)
+                                          fit_centre=centre is None, flip=flip)
         atts = [jax.tree_util.tree_map(lambda a, i=i: a[i], att) for i in range(len(labels))]
         return atts, rays, labels, mirrored
 
@@ -588,6 +588,9 @@ def _unidentified_message(n: int, n_labelled: int, reason: int, rejects_chance: 
         return f"not identified: {n} point(s), at least {MIN_POINTS} are needed"
     if n_labelled >= MIN_ATTITUDE_MATCHES:
         return f"not identified: the {n_labelled} matched stars give no usable attitude (degenerate geometry)"
+    if n_labelled == 0 and int(reason) == reasons.IDENTIFIED:  # the identifier's, undone by the refinement
+        return ("not identified: the identifier's labels did not hold up against the catalog stars its "
+                "camera, refitted with distortion, puts in the frame")
     if n_labelled == 0 and rejects_chance:
         why = reasons.REASONS[int(reason)] if 0 <= int(reason) < len(reasons.REASONS) else "unknown"
         return f"not identified: no hypothesis passed the identifier's tests (first failed: {why})"

@@ -45,12 +45,14 @@ BLEND_MAG = 1.5  # ... and less than this much fainter than the nearest: the poi
 DISTORTION_TERMS = 2  # the terms asked for (the fit keeps those the stars determine)
 
 
-def refine_frames(xy, valid, labels, cat, *, width, height, centre, fit_centre: bool):
+def refine_frames(xy, valid, labels, cat, *, width, height, centre, fit_centre: bool, flip=None):
     """The refined cameras and labels of ``B`` identified frames.
 
     ``xy [B, N, 2]`` px (the solved frame), ``valid [B, N]``, ``labels [B, N]`` catalog ids (-1 none),
     ``cat``: the :class:`~mvdt_jax.catalog.Catalog` of the ids; ``width``, ``height`` px; ``centre``:
-    ``[B, 2]`` optical centres (the solved frame) or ``None`` with ``fit_centre``.
+    ``[B, 2]`` optical centres (the solved frame) or ``None`` with ``fit_centre``; ``flip [B, 2]``: what
+    takes the solved frame's pixels back to the image's (``(1, -1)`` for a mirrored solution; default
+    ones), for the test of which stars fall inside the image.
     Returns ``(cameras, labels [B, N] int64, rays [B, N, 3])``: the
     :class:`~mvdt_jax.distortion.DistortedAttitude` of each frame (host arrays, leading ``[B]``), the new
     labels and the J2000 ray of every point."""
@@ -65,10 +67,11 @@ def refine_frames(xy, valid, labels, cat, *, width, height, centre, fit_centre: 
     if outlier.any():
         labels = np.where(outlier, -1, labels)
         att = _fit(xy, labels, cat, width, height, centre, fit_centre)
-    loose = relabel_frames(xy, valid, att, cat, width, height, max_px=LOOSE_MAX_PX, blends=False)
+    flip = np.ones((len(xy), 2), np.float32) if flip is None else np.asarray(flip, np.float32)
+    loose = relabel_frames(xy, valid, att, cat, width, height, flip, max_px=LOOSE_MAX_PX, blends=False)
     loose = np.where((loose >= 0).sum(1, keepdims=True) >= 3, loose, labels)  # too few: keep the first
     att = _fit(xy, loose, cat, width, height, centre, fit_centre)
-    new = relabel_frames(xy, valid, att, cat, width, height)
+    new = relabel_frames(xy, valid, att, cat, width, height, flip)
     att = _fit(xy, new, cat, width, height, centre, fit_centre)
     rays = np.asarray(_rays(att, xy), np.float64)
     return jax.device_get(att), new, rays
@@ -92,7 +95,7 @@ def _project(att, uv):
     return project_catalog_distorted(att, uv)
 
 
-def relabel_frames(xy, valid, att, cat, width, height, *, max_px: float = MATCH_MAX_PX,
+def relabel_frames(xy, valid, att, cat, width, height, flip, *, max_px: float = MATCH_MAX_PX,
                    blends: bool = True) -> np.ndarray:
     """Steps 2 and 3 of the module docstring for every frame: labels ``[B, N]`` (catalog ids, -1 none),
     within ``clip(MATCH_K * rms, MATCH_MIN_PX, max_px)``; ``blends``: leave a possible blend
@@ -111,8 +114,9 @@ def relabel_frames(xy, valid, att, cat, width, height, *, max_px: float = MATCH_
         cand[i, :len(rows)] = rows
     uv = np.where((cand >= 0)[..., None], cat.unit_vectors[np.maximum(cand, 0)], 0.0).astype(np.float32)
     pxy, ok = jax.device_get(_project(att, uv))
-    ok = ok & (cand >= 0) & (pxy[..., 0] >= -0.5) & (pxy[..., 0] <= width - 0.5) & (pxy[..., 1] >= -0.5) \
-        & (pxy[..., 1] <= height - 0.5)
+    img = pxy * flip[:, None, :]  # in the image's pixels, where the frame's edges are
+    ok = ok & (cand >= 0) & (img[..., 0] >= -0.5) & (img[..., 0] <= width - 0.5) & (img[..., 1] >= -0.5) \
+        & (img[..., 1] <= height - 0.5)
     rms_px = np.asarray(att_h.rms_arcsec, np.float64) / np.asarray(att_h.plate_scale_arcsec, np.float64)
     tol = np.clip(MATCH_K * np.nan_to_num(rms_px, nan=max_px), MATCH_MIN_PX, max_px)  # [B]
     mags = np.where(cand >= 0, np.asarray(cat.magnitudes)[np.maximum(cand, 0)], np.inf)

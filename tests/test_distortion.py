@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 import mvdt_jax as mj
 from mvdt_jax.attitude import Attitude, fit_attitude, pixels_to_rays, project_catalog
-from mvdt_jax.camera_sim import CameraModel
+from mvdt_jax.camera_sim import Detector
 from mvdt_jax.distortion import (
     DIST_MIN_MATCHES,
     DistortedAttitude,
@@ -115,10 +115,10 @@ def test_camera_sim_frames_with_k1():
     """Frames of mvdt_jax.camera_sim with k1 = -0.03 (optical axis at (W/2, H/2)): k1 = +0.03 back."""
     cat = mj.load_catalog("hipparcos", mag_limit=6.0)
     db = mj.build_database(cat, fov_deg=24.0)
-    cam = CameraModel(width_px=W, height_px=H, fov_deg=FOV, k1=-0.03, detect_mag50=5.4,
-                                    false_rate=0.0, centroid_noise_px=0.05, centroid_ref_mag=6.0,
-                                    max_detections=64, merge_px=0.0)
-    maps = mj.simulate(db, 3, 4, protocol="camera", camera=cam, sky=cat)
+    cam = mj.Camera(width_px=W, height_px=H, fov_deg=FOV, k1=-0.03)
+    det = Detector(detect_mag50=5.4, false_rate=0.0, centroid_noise_px=0.05, centroid_ref_mag=6.0,
+                   max_detections=64, merge_px=0.0)
+    maps = mj.simulate(db, 3, 4, protocol="camera", camera=cam, detector=det, sky=cat)
     xy, truth = np.asarray(maps.xy), np.asarray(maps.truth)
     idx = cat.index_of(np.maximum(truth, 0))
     use = np.asarray(maps.valid) & (truth >= 0) & (idx >= 0)
