@@ -30,6 +30,10 @@ def pytest_cmdline_main(config):
 
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
+# XLA's optimisation passes change how fast a program runs, not what it computes; off, the suite's
+# kernels compile in about a third less time (most of the suite is compilation). The bench and the
+# experiments run optimised, and experiments/ab/labels.py compares labels across versions that way.
+jax.config.update("jax_disable_most_optimizations", True)
 # in-process CLI calls would switch on JAX's persistent compilation cache for the whole test session
 os.environ["MVDT_JAX_CACHE_DIR"] = "0"
 
