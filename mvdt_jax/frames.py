@@ -191,9 +191,10 @@ def _finite_or_none(x, digits=None):
 
 def _describe(ident) -> tuple[str, object]:
     """The summary's ``mode`` and ``lam`` for an identifier (the name and ``None`` for a non-MVDT one)."""
-    cfg = getattr(getattr(ident, "improved", ident), "config", None)
-    if ident.family == "mvdt" and cfg is not None:
-        return getattr(ident, "mode", "improved"), "N" if cfg.lam is None else cfg.lam
+    # Cascade.improved is the wrapped MVDT; on an MVDT ``improved`` is the classmethod, not a config.
+    inner = ident.improved if isinstance(ident, Cascade) else ident
+    if isinstance(inner, MVDT):
+        return inner.mode, "N" if inner.config.lam is None else inner.config.lam
     return ident.name, None
 
 

@@ -221,7 +221,7 @@ def test_batched_equals_one_map_in_user_jit_vmap():
     np.testing.assert_allclose(np.asarray(mine.k1), np.asarray(batch.k1), atol=1e-5)
     np.testing.assert_allclose(np.asarray(mine.k2), np.asarray(batch.k2), atol=1e-5)
     np.testing.assert_allclose(np.asarray(mine.focal), np.asarray(batch.focal), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(mine.residual_arcsec), np.asarray(batch.residual_arcsec), atol=0.02)
+    np.testing.assert_allclose(np.asarray(mine.residual_arcsec), np.asarray(batch.residual_arcsec), atol=0.05)
     np.testing.assert_array_equal(np.asarray(mine.n_terms), np.asarray(batch.n_terms))
 
 

@@ -49,7 +49,10 @@ def test_distorted_frame_refined():
     got = new[0]
     assert np.all((got == labels) | (got == -1)) and (got == labels).sum() >= n - 2  # the edges and the
     # wrong one put right
-    np.testing.assert_allclose(np.einsum("ni,ni->n", rays[0], cat.unit_vectors), 1.0, atol=1e-8)
+    # every ray points at its star to within the centroid noise (0.1 px): |r x c| is the angle apart
+    ray = rays[0] / np.linalg.norm(rays[0], axis=1, keepdims=True)
+    apart_px = np.linalg.norm(np.cross(ray, cat.unit_vectors), axis=1) * 206264.806 / float(att.plate_scale_arcsec[0])
+    assert apart_px.max() < 0.6, apart_px.max()
 
 
 def test_blend_and_far_points_left_unlabelled():

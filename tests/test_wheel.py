@@ -45,6 +45,7 @@ def _run(python, code_or_args, cwd, env, timeout=600):
 @pytest.mark.slow
 def test_wheel_installs_and_runs_outside_the_repository(tmp_path):
     src, dist = tmp_path / "src", tmp_path / "dist"  # built from a copy: no build/ left in the checkout
+    src.mkdir()
     for name in ("pyproject.toml", "README.md", "mvdt_jax", "experiments"):
         copy = shutil.copytree if (ROOT / name).is_dir() else shutil.copy
         copy(ROOT / name, src / name, **({"ignore": shutil.ignore_patterns("__pycache__")}
