@@ -1,4 +1,6 @@
 import os
+import shutil
+import tempfile
 
 import jax
 import numpy as np
@@ -29,13 +31,28 @@ def pytest_cmdline_main(config):
         opt.dist = "loadfile"
 
 
+def pytest_unconfigure(config):
+    if not hasattr(config, "workerinput") and os.environ.get(_OWNER) == str(os.getpid()):
+        shutil.rmtree(os.environ[_CACHE], ignore_errors=True)
+
+
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 # XLA's optimisation passes change how fast a program runs, not what it computes; off, the suite's
 # kernels compile in about a third less time (most of the suite is compilation). The bench and the
 # experiments run optimised, and experiments/ab/labels.py compares labels across versions that way.
+# Set in the environment, so the CLI and sweep subprocesses of the tests compile the same way.
+os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
 jax.config.update("jax_disable_most_optimizations", True)
-# in-process CLI calls would switch on JAX's persistent compilation cache for the whole test session
-os.environ["MVDT_JAX_CACHE_DIR"] = "0"
+# One compilation cache for the run, made empty by its first process (the controller, before its
+# workers start: they inherit it) and removed at its end: a kernel one worker or a CLI subprocess has
+# compiled, the others load. Never the user's ~/.cache: every run starts from nothing.
+_CACHE, _OWNER = "MVDT_JAX_TEST_XLA_CACHE", "MVDT_JAX_TEST_XLA_CACHE_OWNER"
+if _CACHE not in os.environ:
+    os.environ[_CACHE] = tempfile.mkdtemp(prefix="mvdt-jax-tests-xla-")
+    os.environ[_OWNER] = str(os.getpid())
+os.environ["MVDT_JAX_CACHE_DIR"] = os.environ[_CACHE]  # in-process CLI calls and subprocesses
+jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
 @pytest.fixture(scope="session")
