@@ -1,0 +1,245 @@
+"""Per-peak measurement of the fast extractor (:mod:`mvdt_jax.extract`): a patch gathered around each
+peak gives its blends, footprint, flux, hot-pixel and clutter tests, and the windowed centroid.
+
+Arrays are ``[C, ...]`` over the C peak slots of one frame (vmapped by :mod:`mvdt_jax.extract`);
+patches are ``[C, P, P]`` with ``P = 2 r + 1`` around the peak pixel, in the frame's pixel units.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+if TYPE_CHECKING:  # annotations only: extract imports these modules
+    from .extract import ExtractPlan, Knobs
+
+from .extract_frame import masked_quantile, mesh_at
+
+FLAG_NEIGHBOUR = 1  # a brighter, resolved peak lies within the patch: kept apart, its light may bias the flux
+FLAG_TRUNCATED = 2  # the measurement patch crosses the frame border
+FLAG_ISOPHOTAL = 256  # the windowed centroid failed or moved too far: the isophotal centroid is reported
+KERNEL_REASONS = ("faint", "clutter", "hot_pixel", "saturated", "blended", "edge")  # the order they apply
+_FOOTPRINT_NEIGHBOURS = 4  # the nearest resolved peaks that share out a footprint
+_CROWD = 3  # a peak with 3 resolved others within twice the patch radius is part of a textured object
+_CLUTTER_SPREAD = 1.5  # a border spread above 1.5 x the noise is texture, not a noise fluctuation
+_CORE_LEVEL = 0.25  # hot-pixel rule (as mvdt_jax.image): a neighbour at this fraction of the peak is lit
+WINDOW_ITERATIONS = 5  # the windowed centroid moves by under 1e-3 px after 5 iterations (real frames)
+_WINDOW_NSIG = 4.0  # the window reaches 4 sigma (SExtractor's WINPOS_NSIG)
+
+
+def _gather(a, py, px, offsets_y, offsets_x):
+    """``a [H, W]`` at ``(py + oy, px + ox)``: values (0 off the frame) and in-frame mask, both
+    ``[C, *offsets.shape]``."""
+    h, w = a.shape
+    yy = py.reshape(-1, *([1] * offsets_y.ndim)) + offsets_y
+    xx = px.reshape(-1, *([1] * offsets_x.ndim)) + offsets_x
+    inside = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
+    flat = jnp.clip(yy, 0, h - 1) * w + jnp.clip(xx, 0, w - 1)
+    return jnp.where(inside, a.reshape(-1)[flat], 0.0), inside
+
+
+def _footprint(above, r: int):
+    """Pixels of ``above [C, P, P]`` 8-connected to the patch centre, grown for ``r`` steps (enough for
+    a footprint to reach the patch border by any path that moves outwards)."""
+    seed = jnp.zeros_like(above).at[:, r, r].set(True) & above
+    p = 2 * r + 1
+
+    def grow(_, fp):
+        q = jnp.pad(fp, ((0, 0), (1, 1), (1, 1)))
+        rows = q[:, :, :p] | q[:, :, 1:p + 1] | q[:, :, 2:]  # separable 3 x 3 dilation
+        return (rows[:, :p] | rows[:, 1:p + 1] | rows[:, 2:]) & above
+
+    return lax.fori_loop(0, r, grow, seed)
+
+
+def windowed_centroid(values, inside, x0, y0, sig, gx, gy, iterations: int = WINDOW_ITERATIONS):
+    """SExtractor's windowed centroid (XWIN) in patches: ``x <- x + 2 sum(w I dx) / sum(w I)`` with
+    ``w = exp(-d^2 / 2 sig^2)`` over the pixels within ``4 sig``, iterated from ``(x0, y0)``.
+
+    values, inside ``[C, P, P]``; x0, y0, sig ``[C]`` (patch coordinates, pixels); gx, gy ``[P, P]`` pixel
+    offsets. The factor 2 makes the iteration converge on the centre of a Gaussian star (the weighted
+    mean of a Gaussian under a Gaussian window of the same width lies halfway). Returns ``(x, y, ok)``:
+    ok is False where the weighted sum was not positive at some step.
+    """
+    s2 = (sig * sig)[:, None, None]
+    reach2 = (_WINDOW_NSIG ** 2) * s2
+
+    def step(_, state):
+        x, y, ok = state
+        dx = gx[None] - x[:, None, None]
+        dy = gy[None] - y[:, None, None]
+        d2 = dx * dx + dy * dy
+        wi = jnp.where(inside & (d2 < reach2), jnp.exp(-0.5 * d2 / s2), 0.0) * values
+        den = jnp.sum(wi, axis=(1, 2))
+        good = den > 0
+        safe = jnp.where(good, den, 1.0)
+        x = jnp.where(good, x + 2.0 * jnp.sum(wi * dx, axis=(1, 2)) / safe, x)
+        y = jnp.where(good, y + 2.0 * jnp.sum(wi * dy, axis=(1, 2)) / safe, y)
+        return x, y, ok & good
+
+    return lax.fori_loop(0, iterations, step, (x0, y0, jnp.ones_like(x0, bool)))
+
+
+def _patch_grid(r: int) -> tuple:
+    """Offsets ``(oy, ox)`` int32 ``[P, P]`` of a patch of radius ``r`` and the flat indices of its border."""
+    off = np.arange(-r, r + 1, dtype=np.int32)
+    oy, ox = np.meshgrid(off, off, indexing="ij")
+    border = np.flatnonzero(((np.abs(oy) == r) | (np.abs(ox) == r)).reshape(-1))
+    return oy, ox, border
+
+
+def measure(img, bg_mesh, filtered, sigma_c, py, px, alive, plan: ExtractPlan, knobs: Knobs) -> dict:
+    """Blends, footprint, flux, isophotal centroid and rejection of each peak, from a patch around it.
+
+    img, filtered ``[H, W]`` (raw and matched-filtered frames), bg_mesh ``[nby, nbx]`` (the background,
+    interpolated at the patch pixels); sigma_c ``[C]`` the filtered noise at each peak; py, px ``[C]``
+    int32 peak pixels in descending S/N; alive ``[C]`` bool (a peak in the slot). Returns a dict of
+    ``[C]`` arrays -- x, y (isophotal centroid, pixels), flux, peak, npix, flag, reason (index into
+    :data:`KERNEL_REASONS`; -1 kept, -2 not a detection: footprint below ``min_area_px``; -3 empty
+    slot), px, py -- and the patches ``vals``, ``inside`` ``[C, P, P]`` (background-subtracted pixels,
+    in-frame mask) that :func:`refine` measures the kept ones in.
+    """
+    r = plan.patch_radius_px
+    n = py.shape[0]
+    oy, ox, border = _patch_grid(r)
+    gy, gx = oy.astype(np.float32), ox.astype(np.float32)
+    raw, inside = _gather(img, py, px, oy, ox)  # [C, P, P]
+    bg = mesh_at(bg_mesh, plan, (py[:, None, None] + oy).astype(jnp.float32),
+                 (px[:, None, None] + ox).astype(jnp.float32))
+    vals = jnp.where(inside, raw - bg, 0.0)
+    filt = jnp.where(inside, _gather(filtered, py, px, oy, ox)[0] - bg, 0.0)  # the filtered background: bg
+    centre = filt[:, r, r]
+
+    merged, resolved_nb, dyy, dxx = _blends(filt, centre, sigma_c, py, px, alive, r, knobs)
+    # crowding: resolved peaks packed around this one (foliage, a lit roof, a cloud edge); the sky at
+    # 5 sigma is sparse (the densest development frame, about 220 detections in 0.8 Mpx, expects 0.2
+    # others within 16 px), and a bright star's own bumps are merged, so they do not count
+    others = alive[None, :] & ~merged[None, :] & alive[:, None] & ~np.eye(n, dtype=bool)
+    d2 = jnp.where(others, dyy * dyy + dxx * dxx, jnp.inf)
+    crowded = jnp.sum(d2 <= float(4 * r * r), axis=1) >= _CROWD
+    # resolved neighbours share out the footprint: a pixel nearer to one of them is theirs (their light
+    # must neither move this centroid nor add to this flux)
+    nd2, nj = lax.top_k(-d2, min(_FOOTPRINT_NEIGHBOURS, n))
+    near = (-nd2 <= float(4 * r * r))[:, :, None, None]
+    ny = jnp.take_along_axis(dyy, nj, axis=1)[:, :, None, None]
+    nx = jnp.take_along_axis(dxx, nj, axis=1)[:, :, None, None]
+    own = jnp.all(~near | ((gy * gy + gx * gx)[None, None] <= (gy - ny) ** 2 + (gx - nx) ** 2), axis=1)
+    above = inside & own & (filt >= (knobs.threshold_sigma * sigma_c)[:, None, None])
+    fp = _footprint(above.at[:, r, r].set(True), r)  # the peak itself passed the detection test
+    npix = jnp.sum(fp, axis=(1, 2)).astype(jnp.int32)
+    flux = jnp.sum(jnp.where(fp, vals, 0.0), axis=(1, 2))
+    wts = jnp.where(fp, jnp.maximum(vals, 0.0), 0.0)  # the isophotal centroid: the fallback of the window
+    sw = jnp.sum(wts, axis=(1, 2))
+    safe = jnp.where(sw > 0, sw, 1.0)
+    x = px.astype(jnp.float32) + jnp.sum(wts * gx, axis=(1, 2)) / safe
+    y = py.astype(jnp.float32) + jnp.sum(wts * gy, axis=(1, 2)) / safe
+
+    hot, peak, raw_peak = _hot_pixel(vals, raw, r, knobs)
+    compact = _stands_out(filt, inside, centre, sigma_c, border, knobs)
+    w, h = plan.width_px, plan.height_px
+    edge = (jnp.minimum(x, y) < knobs.edge_px) | (x > w - 1 - knobs.edge_px) | (y > h - 1 - knobs.edge_px)
+    tests = [~(jnp.isfinite(flux) & (flux > 0)), ~compact | crowded, hot, raw_peak >= knobs.saturation,
+             merged, edge]
+    reason = jnp.full(centre.shape, -1, jnp.int32)
+    for i, bad in reversed(list(enumerate(tests))):  # the first test that applies names the reason
+        reason = jnp.where(bad, i, reason)
+    reason = jnp.where(npix.astype(jnp.float32) < knobs.min_area_px, -2, reason)
+    reason = jnp.where(alive, reason, -3)
+    flag = (jnp.where(resolved_nb, FLAG_NEIGHBOUR, 0)
+            | jnp.where(jnp.all(inside, axis=(1, 2)), 0, FLAG_TRUNCATED)).astype(jnp.int32)
+    return dict(x=x, y=y, flux=flux, peak=peak, npix=npix, flag=flag, reason=reason, vals=vals,
+                inside=inside, px=px, py=py)
+
+
+def _blends(filt, centre, sigma_c, py, px, alive, r: int, knobs: Knobs) -> tuple:
+    """Each peak against the nearest brighter one within the patch radius: merged (a bump on its wing)
+    unless the filtered frame dips between them by ``dip_sigma`` noise and ``dip_fraction`` of the
+    peak's height on the straight way (then resolved: kept apart). Returns ``merged``, ``resolved_nb``
+    ``[C]`` bool and the offsets ``dyy, dxx [C, C]`` (row j relative to row i) of every pair."""
+    n = centre.shape[0]
+    ids = jnp.arange(n)
+    # the peaks come in descending S/N; within a patch the noise is one level: earlier is brighter
+    brighter = jnp.asarray(np.tri(n, k=-1, dtype=bool))
+    dyy = (py[None, :] - py[:, None]).astype(jnp.float32)
+    dxx = (px[None, :] - px[:, None]).astype(jnp.float32)
+    d2 = jnp.where(brighter & alive[None, :] & alive[:, None], dyy * dyy + dxx * dxx, jnp.inf)
+    j = jnp.argmin(d2, axis=1)
+    has_nb = d2[ids, j] <= float(r * r)
+    t = (np.arange(1, 2 * r + 1, dtype=np.float32) / (2 * r + 1))[None, :]
+    ly = jnp.clip(jnp.round(r + t * dyy[ids, j][:, None]), 0, 2 * r).astype(jnp.int32)
+    lx = jnp.clip(jnp.round(r + t * dxx[ids, j][:, None]), 0, 2 * r).astype(jnp.int32)
+    line = jnp.take_along_axis(filt.reshape(n, -1), ly * (2 * r + 1) + lx, axis=1)
+    dip = centre - jnp.min(line, axis=1)
+    resolved = (dip >= knobs.dip_sigma * sigma_c) & (dip >= knobs.dip_fraction * centre) & (knobs.deblend > 0)
+    return has_nb & ~resolved, has_nb & resolved, dyy, dxx
+
+
+def _hot_pixel(vals, raw, r: int, knobs: Knobs) -> tuple:
+    """:mod:`mvdt_jax.image`'s hot-pixel rule on the 3 x 3 box around the brightest pixel of the central
+    3 x 3 (the filtered maximum may sit beside it): ``(hot, peak, raw_peak)`` ``[C]``."""
+    n = vals.shape[0]
+    p = 2 * r + 1
+    core = vals[:, r - 1:r + 2, r - 1:r + 2].reshape(n, 9)
+    k = jnp.argmax(core, axis=1)
+    peak = jnp.max(core, axis=1)
+    o = np.arange(-1, 2)
+    box_at = ((r + k // 3 - 1)[:, None] + np.repeat(o, 3)[None]) * p \
+        + (r + k % 3 - 1)[:, None] + np.tile(o, 3)[None]  # the flat indices of its 3 x 3 box
+    box = jnp.take_along_axis(vals.reshape(n, -1), box_at, axis=1)  # 0 off the frame, as image.py's
+    box_sum = jnp.sum(box, axis=1)
+    peak_fraction = jnp.where(box_sum > 0, peak / jnp.where(box_sum > 0, box_sum, 1.0), 1.0)
+    n_core = jnp.sum(box >= _CORE_LEVEL * peak[:, None], axis=1).astype(jnp.float32)
+    raw_peak = jnp.take_along_axis(raw.reshape(n, -1), box_at[:, 4:5], axis=1)[:, 0]
+    hot = (n_core <= knobs.hot_pixel_max_npix) | (peak_fraction >= knobs.hot_pixel_peak_fraction)
+    return hot, peak, raw_peak
+
+
+def _stands_out(filt, inside, centre, sigma_c, border, knobs: Knobs):
+    """Whether each peak stands out from its surroundings ``[C]``: above the median of the patch border
+    by ``compactness`` of its height (a slope or a lit object raises its border as much as its centre),
+    and by ``threshold_sigma`` times the border's spread where that exceeds the noise by more than its
+    own uncertainty could explain (64 correlated border pixels measure it to about 20 %): in foliage,
+    on a roof or in cloud the surroundings themselves are full of bright spots."""
+    n = filt.shape[0]
+    ring_vals = filt.reshape(n, -1)[:, border]
+    ring_in = inside.reshape(n, -1)[:, border]
+    ring = masked_quantile(ring_vals, ring_in, 0.5, steps=16)
+    ring = jnp.where(jnp.isfinite(ring), ring, 0.0)
+    spread = 1.4826 * masked_quantile(jnp.abs(ring_vals - ring[:, None]), ring_in, 0.5, steps=12,
+                                      geometric=True)
+    local_noise = jnp.maximum(sigma_c, jnp.where(jnp.isfinite(spread), spread, 0.0) / _CLUTTER_SPREAD)
+    height = centre - ring
+    return (height >= knobs.compactness * centre) & (height >= knobs.threshold_sigma * local_noise)
+
+
+def refine(m: dict, idx, plan: ExtractPlan) -> tuple:
+    """Windowed centroids of the peaks ``idx [K]`` of :func:`measure`'s output: ``(x, y, flag)`` ``[K]``,
+    iterated from the peak pixel; the isophotal centroid is kept (``FLAG_ISOPHOTAL``) where the window
+    fails or moves by more than max(1 px, its sigma). Only the K stars returned are refined, in the
+    central ``4 sigma`` of their patches.
+
+    The window's sigma is the PSF model of the matched filter, ``filter_sigma_px``: a window as wide as
+    the PSF gives nearly the least noisy centroid, and one much below 0.9 px is biased towards the
+    pixel centre. (A width per star from its footprint's moments, as the sep path takes, grows with
+    the star's brightness and adds noise: 0.065 px median distance to astrometry.net's ``.corr``
+    positions against 0.043 px with 1 px, pooled over the 18 development frames that have them.)
+    """
+    sig = plan.filter_sigma_px
+    rw = min(plan.patch_radius_px, int(math.ceil(_WINDOW_NSIG * sig)))
+    r = plan.patch_radius_px
+    oy, ox, _ = _patch_grid(rw)
+    cx, cy = m["px"][idx].astype(jnp.float32), m["py"][idx].astype(jnp.float32)  # the peak pixels
+    x0, y0 = m["x"][idx] - cx, m["y"][idx] - cy  # the isophotal centroid, in patch coordinates
+    sub = (slice(None), slice(r - rw, r + rw + 1), slice(r - rw, r + rw + 1))
+    start = jnp.zeros(x0.shape, jnp.float32)  # the peak: a resolved neighbour's light never pulls it off
+    xw, yw, ok = windowed_centroid(m["vals"][idx][sub], m["inside"][idx][sub], start, start,
+                                   jnp.full(x0.shape, sig, jnp.float32), ox.astype(np.float32),
+                                   oy.astype(np.float32))
+    moved = jnp.hypot(xw, yw)
+    win_ok = ok & jnp.isfinite(moved) & (moved < max(1.0, sig))
+    flag = m["flag"][idx] | jnp.where(win_ok, 0, FLAG_ISOPHOTAL).astype(jnp.int32)
+    return cx + jnp.where(win_ok, xw, x0), cy + jnp.where(win_ok, yw, y0), flag
