@@ -35,7 +35,11 @@ MAX_PIXELS = 100_000_000  # larger frames are refused before decoding (memory: 4
 FITS_SUFFIXES = (".fits", ".fit", ".fts")
 TIFF_SUFFIXES = (".tif", ".tiff")
 LUMA_RGB = (0.299, 0.587, 0.114)  # ITU-R BT.601 weights, as Pillow's convert("L")
-REJECT_REASONS = ("faint", "hot_pixel", "saturated", "edge", "beyond_max_sources")
+# the sep path uses the first five; the fast path (mvdt_jax.extract) also rejects peaks that do not stand
+# out from their surroundings (a slope, a lit object, foliage: "clutter"), bumps merged into a brighter
+# neighbour, and counts the peaks beyond its static capacity, which it never measured
+REJECT_REASONS = ("faint", "hot_pixel", "saturated", "edge", "beyond_max_sources", "clutter", "blended",
+                  "beyond_capacity")
 
 # sep's default 3x3 detection filter; normalised so that a filtered frame keeps the data's units
 _KERNEL = np.outer([1.0, 2.0, 1.0], [1.0, 2.0, 1.0]).astype(np.float32) / 16.0
@@ -200,7 +204,7 @@ class Centroids(NamedTuple):
     flux: np.ndarray  # [K] float64: background-subtracted sum over the detection footprint (data units)
     peak: np.ndarray  # [K] float64: highest background-subtracted pixel (data units)
     npix: np.ndarray  # [K] int: pixels in the detection footprint
-    flag: np.ndarray  # [K] int: sep's extraction flags (sep.OBJ_MERGED, sep.OBJ_TRUNC, ...)
+    flag: np.ndarray  # [K] int: sep's extraction flags (sep.OBJ_MERGED, ...); fast: mvdt_jax.extract.FLAG_*
     width_px: int
     height_px: int
     background: float  # median background level (data units)
@@ -238,11 +242,19 @@ def _box3x3(a: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return out
 
 
+METHODS = ("sep", "fast")
+
+
 def extract_centroids(image, *, threshold_sigma: float = 5.0, min_area_px: int = 5, deblend: bool = True,
                       max_sources: int | None = 60, edge_px: float = 3.0, hot_pixel_max_npix: int = 1,
                       hot_pixel_peak_fraction: float = 0.6, saturation: float | None = None,
-                      background_box_px: int = 64) -> Centroids:
+                      background_box_px: int = 64, method: str = "sep") -> Centroids:
     """Find the stars of a frame.
+
+    ``method="sep"`` (the default and the reference) is described below; ``method="fast"`` runs the
+    jitted array program of :mod:`mvdt_jax.extract` with the same options and the same output (its
+    stages and reasons are in that module's docstring; many frames of one size go faster through
+    :func:`extract_centroids_batch`).
 
     Steps: (1) ``sep.Background`` (boxes of ``background_box_px``, shrunk to a quarter of a small
     frame's side) gives a background and noise map; (2) the frame is smoothed with the detection filter
@@ -287,11 +299,19 @@ def extract_centroids(image, *, threshold_sigma: float = 5.0, min_area_px: int =
     Raises:
         ValueError: ``image`` is not 2-D.
     """
-    import sep
-
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     data = np.asarray(image)
     if data.ndim != 2:
         raise ValueError(f"image must be 2-D [H, W], got shape {data.shape}")
+    if method == "fast":
+        return extract_centroids_batch(
+            data[None], threshold_sigma=threshold_sigma, min_area_px=min_area_px, deblend=deblend,
+            max_sources=max_sources, edge_px=edge_px, hot_pixel_max_npix=hot_pixel_max_npix,
+            hot_pixel_peak_fraction=hot_pixel_peak_fraction, saturation=saturation,
+            background_box_px=background_box_px, method="fast")[0]
+    import sep
+
     data = np.ascontiguousarray(data, dtype=np.float32)
     height_px, width_px = data.shape
     if data.size == 0 or min(height_px, width_px) < 3:
@@ -377,6 +397,54 @@ def extract_centroids(image, *, threshold_sigma: float = 5.0, min_area_px: int =
     return Centroids(np.stack([x[idx], y[idx]], axis=1), flux[idx], peak[idx],
                      obj["npix"][idx].astype(int), obj["flag"][idx].astype(int),
                      int(width_px), int(height_px), background, background_rms, n_detected, rejected)
+
+
+def extract_centroids_batch(images, *, threshold_sigma: float = 5.0, min_area_px: int = 5,
+                            deblend: bool = True,
+                            max_sources: int | None = 60, edge_px: float = 3.0, hot_pixel_max_npix: int = 1,
+                            hot_pixel_peak_fraction: float = 0.6, saturation: float | None = None,
+                            background_box_px: int = 64, method: str = "fast") -> list[Centroids]:
+    """Find the stars of many frames of one size: one :class:`Centroids` per frame, in order.
+
+    ``method="fast"`` (default) runs them through one compiled program (:mod:`mvdt_jax.extract`: one
+    compilation per frame size and options, batches of up to 8 frames per call); ``method="sep"`` runs
+    :func:`extract_centroids` on each (the reference). The options are those of
+    :func:`extract_centroids`.
+
+    Args:
+        images: ``[B, H, W]`` array, or a sequence of ``[H, W]`` arrays of one size (any real dtype).
+    Raises:
+        ValueError: the frames are not 2-D, differ in size, are not numbers, or an option is bad.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    options = dict(threshold_sigma=threshold_sigma, min_area_px=min_area_px, deblend=deblend,
+                   max_sources=max_sources, edge_px=edge_px, hot_pixel_max_npix=hot_pixel_max_npix,
+                   hot_pixel_peak_fraction=hot_pixel_peak_fraction, saturation=saturation,
+                   background_box_px=background_box_px)
+    if isinstance(images, np.ndarray) and images.ndim == 3:
+        frames = images
+    else:
+        frames = [np.asarray(f) for f in images]
+        for i, f in enumerate(frames):
+            if f.ndim != 2:
+                raise ValueError(f"image {i} must be 2-D [H, W], got shape {f.shape}")
+        shapes = sorted({f.shape for f in frames})
+        if len(shapes) > 1:
+            sizes = ", ".join("x".join(map(str, s)) for s in shapes)
+            raise ValueError(f"the images differ in size ({sizes}): a batch holds frames of one size")
+    if method == "sep":
+        return [extract_centroids(f, method="sep", **options) for f in frames]
+    if len(frames) == 0:
+        return []
+    height_px, width_px = frames[0].shape
+    if min(height_px, width_px) < 3:
+        return [_empty(width_px, height_px) for _ in range(len(frames))]
+    from . import extract
+
+    plan = extract.make_plan(height_px, width_px, **options)
+    result = extract.extract_batch(np.asarray(frames), plan)
+    return [extract.to_centroids(result, i, plan) for i in range(len(frames))]
 
 
 def write_centroids_csv(path, centroids: Centroids, point_ids=None) -> None:
