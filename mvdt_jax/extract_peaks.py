@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
@@ -23,7 +24,7 @@ FLAG_NEIGHBOUR = 1  # a brighter, resolved peak lies within the patch: kept apar
 FLAG_TRUNCATED = 2  # the measurement patch crosses the frame border
 FLAG_ISOPHOTAL = 256  # the windowed centroid failed or moved too far: the isophotal centroid is reported
 KERNEL_REASONS = ("faint", "clutter", "hot_pixel", "saturated", "blended", "edge")  # the order they apply
-_FOOTPRINT_NEIGHBOURS = 4  # the nearest resolved peaks that share out a footprint
+_NEIGHBOURS = 4  # the nearest peaks looked at: blends, crowding and the footprint split
 _CROWD = 3  # a peak with 3 resolved others within twice the patch radius is part of a textured object
 _CLUTTER_SPREAD = 1.5  # a border spread above 1.5 x the noise is texture, not a noise fluctuation
 _CORE_LEVEL = 0.25  # hot-pixel rule (as mvdt_jax.image): a neighbour at this fraction of the peak is lit
@@ -31,29 +32,18 @@ WINDOW_ITERATIONS = 5  # the windowed centroid moves by under 1e-3 px after 5 it
 _WINDOW_NSIG = 4.0  # the window reaches 4 sigma (SExtractor's WINPOS_NSIG)
 
 
-def _gather(a, py, px, offsets_y, offsets_x):
-    """``a [H, W]`` at ``(py + oy, px + ox)``: values (0 off the frame) and in-frame mask, both
-    ``[C, *offsets.shape]``."""
+def _windows(a, py, px, r: int):
+    """The ``(2 r + 1)^2`` patches of ``a [H, W]`` centred on ``(py, px)``: ``[C, P, P]`` (0 off the
+    frame) and the in-frame mask. One slice per peak of a zero-padded copy: a gather of every pixel
+    costs several times more on a CPU."""
     h, w = a.shape
-    yy = py.reshape(-1, *([1] * offsets_y.ndim)) + offsets_y
-    xx = px.reshape(-1, *([1] * offsets_x.ndim)) + offsets_x
-    inside = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
-    flat = jnp.clip(yy, 0, h - 1) * w + jnp.clip(xx, 0, w - 1)
-    return jnp.where(inside, a.reshape(-1)[flat], 0.0), inside
-
-
-def _footprint(above, r: int):
-    """Pixels of ``above [C, P, P]`` 8-connected to the patch centre, grown for ``r`` steps (enough for
-    a footprint to reach the patch border by any path that moves outwards)."""
-    seed = jnp.zeros_like(above).at[:, r, r].set(True) & above
-    p = 2 * r + 1
-
-    def grow(_, fp):
-        q = jnp.pad(fp, ((0, 0), (1, 1), (1, 1)))
-        rows = q[:, :, :p] | q[:, :, 1:p + 1] | q[:, :, 2:]  # separable 3 x 3 dilation
-        return (rows[:, :p] | rows[:, 1:p + 1] | rows[:, 2:]) & above
-
-    return lax.fori_loop(0, r, grow, seed)
+    size = 2 * r + 1
+    padded = jnp.pad(a, r)
+    win = jax.vmap(lambda y, x: lax.dynamic_slice(padded, (y, x), (size, size)))(py, px)
+    off = np.arange(-r, r + 1)
+    iny = (py[:, None] + off >= 0) & (py[:, None] + off < h)
+    inx = (px[:, None] + off >= 0) & (px[:, None] + off < w)
+    return win, iny[:, :, None] & inx[:, None, :]
 
 
 def windowed_centroid(values, inside, x0, y0, sig, gx, gy, iterations: int = WINDOW_ITERATIONS):
@@ -102,34 +92,26 @@ def measure(img, bg_mesh, filtered, sigma_c, py, px, alive, plan: ExtractPlan, k
     :data:`KERNEL_REASONS`; -1 kept, -2 not a detection: footprint below ``min_area_px``; -3 empty
     slot), px, py -- and the patches ``vals``, ``inside`` ``[C, P, P]`` (background-subtracted pixels,
     in-frame mask) that :func:`refine` measures the kept ones in.
+
+    The footprint is the pixels above the threshold that are nearer to this peak than to any resolved
+    neighbour (:func:`_neighbours`): neighbours share out a blend, and a neighbour's light neither
+    moves this centroid nor adds to this flux.
     """
     r = plan.patch_radius_px
-    n = py.shape[0]
     oy, ox, border = _patch_grid(r)
     gy, gx = oy.astype(np.float32), ox.astype(np.float32)
-    raw, inside = _gather(img, py, px, oy, ox)  # [C, P, P]
+    raw, inside = _windows(img, py, px, r)  # [C, P, P]
     bg = mesh_at(bg_mesh, plan, (py[:, None, None] + oy).astype(jnp.float32),
                  (px[:, None, None] + ox).astype(jnp.float32))
     vals = jnp.where(inside, raw - bg, 0.0)
-    filt = jnp.where(inside, _gather(filtered, py, px, oy, ox)[0] - bg, 0.0)  # the filtered background: bg
+    filt = jnp.where(inside, _windows(filtered, py, px, r)[0] - bg, 0.0)  # the filtered background: bg
     centre = filt[:, r, r]
 
-    merged, resolved_nb, dyy, dxx = _blends(filt, centre, sigma_c, py, px, alive, r, knobs)
-    # crowding: resolved peaks packed around this one (foliage, a lit roof, a cloud edge); the sky at
-    # 5 sigma is sparse (the densest development frame, about 220 detections in 0.8 Mpx, expects 0.2
-    # others within 16 px), and a bright star's own bumps are merged, so they do not count
-    others = alive[None, :] & ~merged[None, :] & alive[:, None] & ~np.eye(n, dtype=bool)
-    d2 = jnp.where(others, dyy * dyy + dxx * dxx, jnp.inf)
-    crowded = jnp.sum(d2 <= float(4 * r * r), axis=1) >= _CROWD
-    # resolved neighbours share out the footprint: a pixel nearer to one of them is theirs (their light
-    # must neither move this centroid nor add to this flux)
-    nd2, nj = lax.top_k(-d2, min(_FOOTPRINT_NEIGHBOURS, n))
-    near = (-nd2 <= float(4 * r * r))[:, :, None, None]
-    ny = jnp.take_along_axis(dyy, nj, axis=1)[:, :, None, None]
-    nx = jnp.take_along_axis(dxx, nj, axis=1)[:, :, None, None]
-    own = jnp.all(~near | ((gy * gy + gx * gx)[None, None] <= (gy - ny) ** 2 + (gx - nx) ** 2), axis=1)
-    above = inside & own & (filt >= (knobs.threshold_sigma * sigma_c)[:, None, None])
-    fp = _footprint(above.at[:, r, r].set(True), r)  # the peak itself passed the detection test
+    merged, resolved_nb, crowded, ny, nx, near = _neighbours(filt, centre, sigma_c, py, px, alive, r, knobs)
+    ny, nx = ny[:, :, None, None], nx[:, :, None, None]
+    own = jnp.all(~near[:, :, None, None] | ((gy * gy + gx * gx) <= (gy - ny) ** 2 + (gx - nx) ** 2), axis=1)
+    fp = inside & own & (filt >= (knobs.threshold_sigma * sigma_c)[:, None, None])
+    fp = fp.at[:, r, r].set(True)  # the peak itself passed the detection test
     npix = jnp.sum(fp, axis=(1, 2)).astype(jnp.int32)
     flux = jnp.sum(jnp.where(fp, vals, 0.0), axis=(1, 2))
     wts = jnp.where(fp, jnp.maximum(vals, 0.0), 0.0)  # the isophotal centroid: the fallback of the window
@@ -155,27 +137,43 @@ def measure(img, bg_mesh, filtered, sigma_c, py, px, alive, plan: ExtractPlan, k
                 inside=inside, px=px, py=py)
 
 
-def _blends(filt, centre, sigma_c, py, px, alive, r: int, knobs: Knobs) -> tuple:
-    """Each peak against the nearest brighter one within the patch radius: merged (a bump on its wing)
-    unless the filtered frame dips between them by ``dip_sigma`` noise and ``dip_fraction`` of the
-    peak's height on the straight way (then resolved: kept apart). Returns ``merged``, ``resolved_nb``
-    ``[C]`` bool and the offsets ``dyy, dxx [C, C]`` (row j relative to row i) of every pair."""
+def _neighbours(filt, centre, sigma_c, py, px, alive, r: int, knobs: Knobs) -> tuple:
+    """The peaks around each peak, from its :data:`_NEIGHBOURS` nearest within twice the patch radius.
+
+    Blends: a peak whose nearest brighter neighbour lies within the patch radius is merged into it (a
+    bump on its wing) unless the filtered frame dips between them by ``dip_sigma`` noise and
+    ``dip_fraction`` of the peak's height on the straight way (then resolved: kept apart).
+    Crowding: :data:`_CROWD` resolved neighbours (foliage, a lit roof, a cloud edge). The sky at
+    5 sigma is sparse (the densest development frame, about 220 detections in 0.8 Mpx, expects 0.2
+    others within 16 px), and a bright star's own bumps are merged, so they do not count.
+
+    Returns ``merged``, ``resolved_nb``, ``crowded`` ``[C]`` bool and, for the footprint split, the
+    neighbours' offsets ``ny, nx`` ``[C, M]`` (pixels) with ``near [C, M]`` (a resolved one within reach).
+    """
     n = centre.shape[0]
-    ids = jnp.arange(n)
-    # the peaks come in descending S/N; within a patch the noise is one level: earlier is brighter
-    brighter = jnp.asarray(np.tri(n, k=-1, dtype=bool))
+    m = min(_NEIGHBOURS, max(n - 1, 1))
     dyy = (py[None, :] - py[:, None]).astype(jnp.float32)
     dxx = (px[None, :] - px[:, None]).astype(jnp.float32)
-    d2 = jnp.where(brighter & alive[None, :] & alive[:, None], dyy * dyy + dxx * dxx, jnp.inf)
-    j = jnp.argmin(d2, axis=1)
-    has_nb = d2[ids, j] <= float(r * r)
+    others = alive[None, :] & alive[:, None] & ~np.eye(n, dtype=bool)
+    neg_d2, nj = lax.top_k(jnp.where(others, -(dyy * dyy + dxx * dxx), -jnp.inf), m)  # [C, M], nearest first
+    d2 = -neg_d2
+    ny, nx = jnp.take_along_axis(dyy, nj, axis=1), jnp.take_along_axis(dxx, nj, axis=1)
+    # the peaks come in descending S/N; within a patch the noise is one level: an earlier one is brighter
+    brighter = (nj < jnp.arange(n)[:, None]) & (d2 <= float(r * r))
+    first = jnp.argmax(brighter, axis=1)
+    has_nb = jnp.any(brighter, axis=1)
+    by = jnp.take_along_axis(ny, first[:, None], axis=1)
+    bx = jnp.take_along_axis(nx, first[:, None], axis=1)
     t = (np.arange(1, 2 * r + 1, dtype=np.float32) / (2 * r + 1))[None, :]
-    ly = jnp.clip(jnp.round(r + t * dyy[ids, j][:, None]), 0, 2 * r).astype(jnp.int32)
-    lx = jnp.clip(jnp.round(r + t * dxx[ids, j][:, None]), 0, 2 * r).astype(jnp.int32)
+    ly = jnp.clip(jnp.round(r + t * by), 0, 2 * r).astype(jnp.int32)
+    lx = jnp.clip(jnp.round(r + t * bx), 0, 2 * r).astype(jnp.int32)
     line = jnp.take_along_axis(filt.reshape(n, -1), ly * (2 * r + 1) + lx, axis=1)
     dip = centre - jnp.min(line, axis=1)
     resolved = (dip >= knobs.dip_sigma * sigma_c) & (dip >= knobs.dip_fraction * centre) & (knobs.deblend > 0)
-    return has_nb & ~resolved, has_nb & resolved, dyy, dxx
+    merged = has_nb & ~resolved
+    near = (d2 <= float(4 * r * r)) & ~merged[nj]
+    crowded = jnp.sum(near, axis=1) >= _CROWD
+    return merged, has_nb & resolved, crowded, ny, nx, near
 
 
 def _hot_pixel(vals, raw, r: int, knobs: Knobs) -> tuple:
@@ -207,10 +205,10 @@ def _stands_out(filt, inside, centre, sigma_c, border, knobs: Knobs):
     n = filt.shape[0]
     ring_vals = filt.reshape(n, -1)[:, border]
     ring_in = inside.reshape(n, -1)[:, border]
-    ring = masked_quantile(ring_vals, ring_in, 0.5, steps=16)
+    ring = masked_quantile(ring_vals, ring_in, 0.5, steps=14)
     ring = jnp.where(jnp.isfinite(ring), ring, 0.0)
-    spread = 1.4826 * masked_quantile(jnp.abs(ring_vals - ring[:, None]), ring_in, 0.5, steps=12,
-                                      geometric=True)
+    spread = 1.4826 * masked_quantile(jnp.abs(ring_vals - ring[:, None]), ring_in, 0.5, steps=9,
+                                      geometric=True)  # to 3.3 %: enough for a factor 1.5
     local_noise = jnp.maximum(sigma_c, jnp.where(jnp.isfinite(spread), spread, 0.0) / _CLUTTER_SPREAD)
     height = centre - ring
     return (height >= knobs.compactness * centre) & (height >= knobs.threshold_sigma * local_noise)
