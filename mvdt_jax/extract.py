@@ -1,57 +1,60 @@
 """A fast star extractor: frames in, centroids out, as one jitted, batched array program.
 
-:func:`extract_batch` runs on ``[B, H, W]`` float32 frames of one size in one call (vmapped, the same on
-a GPU) and returns padded arrays (:class:`ExtractResult`); :func:`to_centroids` turns one image of it
-into :class:`mvdt_jax.image.Centroids`, the table the ``sep`` path (:func:`mvdt_jax.image.extract_centroids`)
-returns, whose ``method="fast"`` calls this module. Every capacity is static and decided on the host
-(:func:`make_plan`): one compilation per (H, W, options) and batch bucket (1, 2, 4, ... images), never
-one per call.
+:func:`extract_batch` runs on ``[B, H, W]`` frames of one size in one compiled call (vmapped on an
+accelerator, one frame after the other on a CPU: :func:`_compiled` says why) and returns padded arrays
+(:class:`ExtractResult`); :func:`to_centroids` turns one frame of it into the
+:class:`mvdt_jax.image.Centroids` that the ``sep`` path returns (:func:`mvdt_jax.image.extract_centroids`
+with ``method="fast"`` and :func:`mvdt_jax.image.extract_centroids_batch` call this module). Sizes and
+capacities are static, decided on the host (:func:`make_plan`): one compilation per frame size, patch,
+capacity, K and batch bucket (1, 2, 4, 8 frames); thresholds and the other options are runtime scalars
+(:class:`Knobs`), so changing them compiles nothing.
 
-Stages (each a function below, with its reasons):
+Stages (frame-wide in :mod:`mvdt_jax.extract_frame`, per peak in :mod:`mvdt_jax.extract_peaks`):
 
-1. **background** (:func:`background_mesh`): blocks of ``box_px`` (sep's mesh size), each split into
-   8 x 8 bins; the block's level is the median of its bin means. The bin means average the noise (the
-   median of 64 of them is about as precise as the median of all the block's pixels) and the median
-   ignores the few bins a star, a hot pixel or a tree edge lights. The mesh is 3 x 3 median-filtered
-   (sep's ``fw = fh = 3``: a block covered by a bright star or an object takes its neighbours' level)
-   and interpolated bilinearly between block centres: linear, so it never overshoots next to a sharp
-   roof or tree edge the way a cubic spline does (an overshoot is a false ridge of stars).
-2. **matched filter** (:func:`smooth`): a separable Gaussian of ``filter_sigma_px`` (about a star's
-   PSF: the S/N of a point source is within 10 % of its optimum for a filter within a factor 1.5 of
-   the PSF width), truncated at 2.5 sigma, normalised to unit sum so the filtered frame keeps the
-   data's units.
-3. **noise** (:func:`noise_mesh`): 1.4826 x the median absolute value of the *filtered* residual in
-   each block, on every ``sample_stride_px``-th pixel. Measuring the filtered frame itself catches what a
-   per-pixel estimate misses: noise correlated between neighbours (JPEG blocks, debayering) and
-   8-bit quantisation of a dark sky (clipped at 0), exactly as the threshold will see them. The
-   median of |S| about 0 (not about the block's own median) is off only to second order in the
-   background error. The mesh is median-filtered like the background and never below the frame's
-   median noise: a block whose estimate dips would let its noise peaks through.
+1. **matched filter** (:func:`filter_frame`): a separable Gaussian of ``filter_sigma_px`` (the PSF model:
+   a point source's S/N is within 10 % of its optimum for a filter within a factor 1.5 of the PSF's
+   width), truncated at 2 sigma, unit sum (the filtered frame keeps the data's units), renormalised
+   where it falls off the frame. The frame is not background-subtracted first: the filter of the
+   smooth background is the background, so every stage subtracts the interpolated mesh where it reads.
+2. **background** (:func:`background_mesh`): blocks of ``background_box_px`` (sep's mesh size), each
+   measured on 16 x 16 of its filtered pixels: the median of those samples (each already the mean of
+   the dozen pixels under the kernel) is about as precise as a median of every pixel, at a sixteenth
+   of the reads, and ignores the few a star, a hot pixel or a tree edge lights. The mesh is 3 x 3
+   median-filtered (sep's ``fw = fh = 3``: a block covered by a bright star or an object takes its
+   neighbours' level) and interpolated bilinearly between block centres: linear, so it never
+   overshoots beside a sharp roof or tree edge as a cubic spline does (an overshoot is a false ridge).
+3. **noise** (:func:`noise_mesh`): 1.4826 x the median |filtered - background| of the same samples.
+   Measuring the filtered frame itself catches what a per-pixel estimate misses: noise correlated
+   between neighbours (JPEG blocks, debayering) and the 8-bit quantisation of a dark sky, as the
+   threshold sees them. Median-filtered too (an estimate low by chance would let noise peaks
+   through), but a block noisier than 1.3 x its neighbourhood (foliage beside clean sky) keeps its
+   own; never below the frame's median noise. The medians are bisections (no sort: slow on a CPU).
 4. **peaks** (:func:`find_peaks`): local maxima of the filtered frame over the 8 neighbours (a tie goes
-   to the first in raster order, so a flat top gives one peak) at or above ``threshold_sigma`` times
-   the local noise; the most significant ``capacity`` of them are taken with ``lax.top_k`` over 2 x 2
-   tiles (two such maxima cannot share a 2 x 2 tile: they would be neighbours, so the tile maximum
-   loses nothing and the selection runs on a quarter of the pixels). More peaks than ``capacity`` is
-   reported (``overflow``, ``n_unexamined``), never silently dropped.
-5. **measurement** (:func:`measure`) in a ``(2 r + 1)^2`` patch gathered around each peak: the
-   footprint (pixels above the threshold connected to the peak, as sep's), its flux (sum of the
-   background-subtracted pixels) and peak; the isophotal centroid and second moments, then the
-   windowed centroid (SExtractor's XWIN: an iterated Gaussian-weighted first moment with the window
-   sigma from the footprint's moments, ``sep.winpos`` as the sep path uses); the isophotal centroid
-   is kept where the window fails or moves by more than max(1 px, its sigma).
-6. **rejection**, each peak counted under the first that applies: ``faint`` (flux <= 0), ``extended``
-   (the peak stands less than ``compactness`` of its height above the median of the patch's border:
-   a slope of sky glow, a roof or a tree lit by the town, not a point source), ``hot_pixel``
-   (:mod:`mvdt_jax.image`'s rule on the 3 x 3 box of the brightest pixel), ``saturated`` (its raw
-   brightest pixel at or above ``saturation``), ``blended`` (see below), ``edge`` (centroid within
-   ``edge_px`` of the border); peaks whose footprint has fewer than ``min_area_px`` pixels are not
-   detections at all (as in sep). The ``max_sources`` largest fluxes are kept.
+   to the first in raster order, so a flat top gives one peak) with S/N >= ``threshold_sigma``; the
+   most significant ``capacity`` are taken with ``lax.top_k`` over 2 x 2 tiles (two maxima cannot share
+   a tile: they would be neighbours; so the tile's best loses nothing and the selection runs on a
+   quarter of the pixels). More peaks than ``capacity`` are counted (``overflow``, ``beyond_capacity``),
+   never silently dropped.
+5. **measurement** (:func:`measure`), in a ``(2 r + 1)^2`` patch sliced around each peak: its nearest
+   peaks (blends, crowding, the footprint's share), the footprint (pixels above the threshold nearer to
+   this peak than to a resolved neighbour), flux (background-subtracted sum over it), peak, the
+   isophotal centroid; then, for the K kept only, the windowed centroid (:func:`refine`: SExtractor's
+   XWIN, from the peak pixel, with the PSF model's sigma as the window).
+6. **rejection**, each peak counted under the first that applies: ``faint`` (flux <= 0), ``clutter`` (it
+   does not stand out from its surroundings -- the median and spread of the patch border -- or it is
+   crowded by resolved peaks: a slope of sky glow, a lit roof, foliage), ``hot_pixel``
+   (:mod:`mvdt_jax.image`'s rule on the 3 x 3 box of the brightest pixel; cosmic-ray hits too),
+   ``saturated`` (its raw brightest pixel at or above ``saturation``), ``blended`` (below), ``edge``
+   (isophotal centroid within ``edge_px`` of the border); peaks whose footprint has fewer than
+   ``min_area_px`` pixels are not detections at all (as in sep). The ``max_sources`` largest fluxes are
+   kept.
 
-**Blends** are split deliberately, not by accident: a peak with a brighter peak within the patch
-radius is kept apart (``FLAG_NEIGHBOUR``) only when the filtered frame dips between them by at least
-``dip_sigma`` times the noise and ``dip_fraction`` of its height (a resolved pair, each with its own
-windowed centroid); otherwise it is a bump on the brighter star's wing (noise, a JPEG ringing, a
-bloom) and is merged into it (``blended``). ``deblend=False`` merges every such peak.
+**Blends** are split deliberately: a peak with a brighter one within the patch radius is kept apart
+(``FLAG_NEIGHBOUR``) only when the filtered frame dips between them by ``dip_sigma`` times the noise and
+``dip_fraction`` of its height (a resolved pair: each its own footprint and windowed centroid);
+otherwise it is a bump on the brighter star's wing (noise, a JPEG ringing, a bloom) and is merged
+into it (``blended``). ``deblend=False`` merges every such peak. Peaks closer than the 8-neighbourhood
+are one peak.
 
 Coordinates are 0-based pixel centres, ``x`` = column, ``y`` = row (downwards), as in
 :mod:`mvdt_jax.image`. Inside the kernel, empty slots of padded outputs hold NaN (floats) or -1 (ints)
@@ -73,11 +76,13 @@ from jax import lax
 
 from .extract_frame import (  # noqa: F401 (the stages, public here)
     background_mesh,
+    filter_frame,
     find_peaks,
     masked_quantile,
     median_filter3,
     mesh_at,
     noise_mesh,
+    small_median,
     smooth,
     upsample,
 )
@@ -264,22 +269,29 @@ class ExtractResult(NamedTuple):
 
 
 def extract_one(img, knobs: Knobs, plan: ExtractPlan) -> dict:
-    """The whole extractor on one frame ``img [H, W]`` float32 (traced; vmapped by :func:`extract_batch`).
+    """The whole extractor on one frame ``img [H, W]`` float32 (traced; batched by :func:`_compiled`).
 
     The pixels must be finite (:func:`extract_batch` replaces the others). Returns a dict of the
     :class:`ExtractResult` fields for one image (``[K]`` arrays and scalars).
     """
     TRACE_COUNT[0] += 1
-    # the filter of the smooth (piecewise linear) background is the background itself: the filtered
-    # frame is not background-subtracted, each stage subtracts the interpolated mesh where it reads
-    filtered = smooth(img, plan.filter_taps)
+    # the raw frame is padded once (for the patches and the filter), the filtered frame is written once
+    # in a border of the patch radius; every later stage reads slices of these two. The filter of the
+    # smooth (piecewise linear) background is the background itself: the filtered frame is not
+    # background-subtracted, each stage subtracts the interpolated mesh where it reads
+    r, t = plan.patch_radius_px, len(plan.filter_taps) // 2
+    h, w = plan.height_px, plan.width_px
+    pad = max(r, t)
+    padded = jnp.pad(img, pad)
+    filtered_r = filter_frame(padded, pad, plan.filter_taps, h, w, r)
+    filtered = filtered_r[r:r + h, r:r + w]
     bg_mesh = background_mesh(filtered, plan)
     sig_mesh, sig_floor = noise_mesh(filtered, bg_mesh, plan)
     sig_tiles = upsample(sig_mesh, plan, 2, 0.5)
-    py, px, snr, n_peaks = find_peaks(filtered, upsample(bg_mesh, plan, 2, 0.5), sig_tiles, plan, knobs)
+    py, px, snr, n_peaks = find_peaks(filtered_r, r, upsample(bg_mesh, plan, 2, 0.5), sig_tiles, plan, knobs)
     alive = snr > -jnp.inf
     sigma_c = sig_tiles[py // 2, px // 2]  # the noise the peak was detected against
-    m = measure(img, bg_mesh, filtered, sigma_c, py, px, alive, plan, knobs)
+    m = measure(padded, filtered_r, (pad, r), bg_mesh, sigma_c, py, px, alive, plan, knobs)
 
     reason = m["reason"]
     keep = reason == -1
@@ -299,14 +311,34 @@ def extract_one(img, knobs: Knobs, plan: ExtractPlan) -> dict:
         flux=jnp.where(valid, m["flux"][idx], nan), peak=jnp.where(valid, m["peak"][idx], nan),
         npix=jnp.where(valid, m["npix"][idx], -1), flag=jnp.where(valid, flag, -1), valid=valid,
         rejected=rejected, n_detected=n_peaks - n_small, overflow=n_unexamined > 0,
-        background=masked_quantile(bg_mesh.reshape(1, -1), np.ones((1, bg_mesh.size), bool), 0.5)[0],
+        background=small_median(bg_mesh),
         noise_px=sig_floor / plan.noise_gain)
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled(plan: ExtractPlan):
-    """The jitted, vmapped kernel of a static plan (see :func:`static_part`): ``(images, knobs)``."""
-    return jax.jit(jax.vmap(functools.partial(extract_one, plan=plan), in_axes=(0, None)))
+def _compiled(plan: ExtractPlan, backend: str):
+    """The jitted batch kernel of a static plan (see :func:`static_part`): ``(images, knobs)``.
+
+    On an accelerator the frames are vmapped (one wide program fills the device); on a CPU they run
+    one after the other inside the one compiled call (``lax.map``; the blank frames that pad a batch
+    to its bucket are skipped by ``lax.cond``): a frame's passes then stay in the cache, where the
+    vmapped passes over 4 frames at once ran at half the speed per frame (4 ESA frames on this 2-core
+    machine, minimum of 10 calls: 20 ms per frame vmapped, 10 ms in lax.map and in single calls)."""
+    one = functools.partial(extract_one, plan=plan)
+    if backend != "cpu":
+        return jax.jit(lambda images, knobs, n_real: jax.vmap(one, in_axes=(0, None))(images, knobs))
+
+    def frames(images, knobs, n_real):
+        blank = jax.eval_shape(one, images[0], knobs)
+
+        def each(args):  # the blank frames that pad a batch to its bucket cost nothing here
+            i, img = args
+            return lax.cond(i < n_real, lambda: one(img, knobs),
+                            lambda: jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), blank))
+
+        return lax.map(each, (jnp.arange(images.shape[0]), images))
+
+    return jax.jit(frames)
 
 
 def _bucket(n: int) -> int:
@@ -335,7 +367,7 @@ def extract_batch(images, plan: ExtractPlan) -> ExtractResult:
         a = a.copy()
         for i in np.flatnonzero(~finite.reshape(len(a), -1).all(axis=1)):  # only the images with NaN/inf
             a[i][~finite[i]] = np.median(a[i][finite[i]]) if finite[i].any() else 0.0
-    fn = _compiled(static_part(plan))
+    fn = _compiled(static_part(plan), jax.default_backend())
     knobs = knobs_of(plan)
     parts = []
     for start in range(0, a.shape[0], _MAX_BATCH):
@@ -344,7 +376,7 @@ def extract_batch(images, plan: ExtractPlan) -> ExtractResult:
         size = _bucket(n)
         if size > n:
             chunk = np.concatenate([chunk, np.zeros((size - n, *chunk.shape[1:]), np.float32)])
-        out = jax.device_get(fn(chunk, knobs))
+        out = jax.device_get(fn(chunk, knobs, np.int32(n)))
         parts.append({key: v[:n] for key, v in out.items()})
     if not parts:
         return _empty_result(plan, 0)

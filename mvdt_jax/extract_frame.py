@@ -1,7 +1,7 @@
 """Frame-level stages of the fast extractor (:mod:`mvdt_jax.extract`): robust block statistics without
 sorting, the background and noise meshes, their interpolation, the matched filter and the peak search.
 
-Each function works on one frame (vmapped by :mod:`mvdt_jax.extract`); shapes are in the docstrings,
+Each function works on one frame (batched by :mod:`mvdt_jax.extract`); shapes are in the docstrings,
 ``plan`` is an :class:`mvdt_jax.extract.ExtractPlan` (static sizes) and ``knobs`` its runtime options
 (:class:`mvdt_jax.extract.Knobs`). Why each stage is built as it is: the docstring of
 :mod:`mvdt_jax.extract`.
@@ -68,6 +68,14 @@ def masked_quantile(values, mask, q: float, steps: int = 24, geometric: bool = F
     return jnp.where(n > 0, out, jnp.nan)
 
 
+def small_median(a):
+    """The median of a small array (a mesh: hundreds of values), by sorting: one operation, where a
+    bisection would launch dozens of tiny ones."""
+    s = jnp.sort(a.reshape(-1))
+    n = s.shape[0]
+    return 0.5 * (s[(n - 1) // 2] + s[n // 2])
+
+
 def median9(stack):
     """Median of ``stack [9, ...]`` along axis 0 with a 19-exchange sorting network (no sort)."""
     p = list(stack)
@@ -127,7 +135,7 @@ def background_mesh(filtered, plan: ExtractPlan):
     median of a block's 16 x 16 samples is about as precise as the median of all its pixels' means,
     and reading one pixel in ``stride^2`` costs a sixteenth of a pass."""
     cells, mask = _block_samples(filtered, plan)
-    return median_filter3(masked_quantile(cells, mask, 0.5, steps=24))
+    return median_filter3(masked_quantile(cells, mask, 0.5, steps=18))  # to range / 2^18: far below the noise
 
 
 def _interp_matrix(positions: np.ndarray, n_px: int, box: int) -> np.ndarray:
@@ -164,26 +172,40 @@ def upsample(mesh, plan: ExtractPlan, step: int = 1, offset: float = 0.0):
     return rows @ jnp.asarray(ax)
 
 
-def mesh_at(mesh, plan: ExtractPlan, y, x):
-    """``mesh [nby, nbx]`` interpolated as :func:`upsample` does at the pixel positions ``y, x`` (any
-    equal shapes, float32): four gathers from the small mesh per point. The block centres are evenly
-    spaced but for a partial last block, whose centre is nearer: the uniform index is right there too."""
-    def pairs(pos, n_px):
-        n_blocks = -(-n_px // plan.box_px)
-        starts = np.arange(n_blocks) * plan.box_px
-        centres = (starts + np.minimum(starts + plan.box_px, n_px) - 1) / 2.0
-        if n_blocks == 1:
-            zero = jnp.zeros(pos.shape, jnp.int32)
-            return zero, zero, jnp.zeros(pos.shape, jnp.float32)
-        i1 = jnp.floor((pos - float(centres[0])) / plan.box_px).astype(jnp.int32) + 1
-        i1 = jnp.clip(i1, 1, n_blocks - 1)
-        c = jnp.asarray(centres, jnp.float32)
-        return i1 - 1, i1, jnp.clip((pos - c[i1 - 1]) / (c[i1] - c[i1 - 1]), 0.0, 1.0)
+def _axis_weights(pos, n_px: int, box: int):
+    """Interpolation weights ``[..., n_blocks]`` of the positions ``pos`` (pixels, float32) between
+    the block centres of an axis of ``n_px`` pixels, as :func:`upsample` interpolates: two nonzero
+    weights per position, constant beyond the outer centres. The centres are evenly spaced but for a
+    partial last block, whose centre is nearer: the uniform index is right there too."""
+    n_blocks = -(-n_px // box)
+    starts = np.arange(n_blocks) * box
+    centres = (starts + np.minimum(starts + box, n_px) - 1) / 2.0
+    if n_blocks == 1:
+        return jnp.ones((*pos.shape, 1), jnp.float32)
+    i1 = jnp.clip(jnp.floor((pos - float(centres[0])) / box).astype(jnp.int32) + 1, 1, n_blocks - 1)
+    c = jnp.asarray(centres, jnp.float32)
+    w1 = jnp.clip((pos - c[i1 - 1]) / (c[i1] - c[i1 - 1]), 0.0, 1.0)
+    blocks = jnp.arange(n_blocks)
+    return (jnp.where(blocks == (i1 - 1)[..., None], (1.0 - w1)[..., None], 0.0)
+            + jnp.where(blocks == i1[..., None], w1[..., None], 0.0))
 
-    y0, y1, wy = pairs(y, plan.height_px)
-    x0, x1, wx = pairs(x, plan.width_px)
-    return ((1 - wy) * ((1 - wx) * mesh[y0, x0] + wx * mesh[y0, x1])
-            + wy * ((1 - wx) * mesh[y1, x0] + wx * mesh[y1, x1]))
+
+def mesh_at(mesh, plan: ExtractPlan, y, x):
+    """``mesh [nby, nbx]`` interpolated as :func:`upsample` does at the pixel positions ``y, x``
+    (equal shapes ``[...]``, float32): ``sum_ab wy_a mesh_ab wx_b`` per point."""
+    wy = _axis_weights(y, plan.height_px, plan.box_px)
+    wx = _axis_weights(x, plan.width_px, plan.box_px)
+    return jnp.sum((wy @ mesh) * wx, axis=-1)
+
+
+def mesh_patches(mesh, plan: ExtractPlan, py, px, offsets):
+    """``mesh [nby, nbx]`` interpolated on the patches ``(py + oy, px + ox)`` for the offsets ``[P]``:
+    ``[C, P, P]``, as two small matrix products per patch (``wy @ mesh @ wx^T``): gathering four mesh
+    values for each patch pixel cost more than the whole rest of the measurement on a CPU."""
+    off = np.asarray(offsets, np.float32)
+    wy = _axis_weights(py.astype(jnp.float32)[:, None] + off, plan.height_px, plan.box_px)  # [C, P, nby]
+    wx = _axis_weights(px.astype(jnp.float32)[:, None] + off, plan.width_px, plan.box_px)  # [C, P, nbx]
+    return jnp.einsum("cia,ab,cjb->cij", wy, mesh, wx)
 
 
 def _edge_norm(n: int, taps: tuple) -> np.ndarray:
@@ -196,14 +218,29 @@ def _edge_norm(n: int, taps: tuple) -> np.ndarray:
 
 def smooth(a, taps: tuple):
     """``a [H, W]`` convolved with the separable kernel ``outer(taps, taps)``; near the border the taps
-    that fall off the frame are dropped and the rest renormalised (zero padding and a static weight:
-    replicating the edge pixels costs XLA a concatenation, a full extra copy of the frame)."""
+    that fall off the frame are dropped and the rest renormalised (as :func:`filter_frame`)."""
     h, w = a.shape
-    r = len(taps) // 2
-    p = lax.optimization_barrier(jnp.pad(a, ((r, r), (0, 0))))  # a padding fused into 5 reads costs more
-    rows = sum(t * p[i:i + h] for i, t in enumerate(taps)) * _edge_norm(h, taps)[:, None]
-    p = lax.optimization_barrier(jnp.pad(rows, ((0, 0), (r, r))))
-    return sum(t * p[:, i:i + w] for i, t in enumerate(taps)) * _edge_norm(w, taps)[None, :]
+    t = len(taps) // 2
+    return filter_frame(jnp.pad(a, t), t, taps, h, w, 0)[:h, :w]
+
+
+def filter_frame(padded, pad: int, taps: tuple, h: int, w: int, margin: int):
+    """The matched filter of an ``[h, w]`` frame handed over with ``pad >= t`` zero pixels all round
+    (``t`` the taps' radius), renormalised where taps fall off the frame, set in a border of -inf
+    ``margin`` pixels wide (one more row / column for an odd size: whole 2 x 2 tiles):
+    ``[2 ceil(h/2) + 2 margin, 2 ceil(w/2) + 2 margin]``. The peak search reads its inner ring, the
+    patches its margin, the background samples its interior.
+
+    Zero padding and a static weight (replicating the edge is a concatenation: a full extra copy).
+    Both passes end in a padding because XLA writes a padding out: the pass before it is computed
+    once, where fused into the 5 (or 9) shifted reads that follow it would be computed at each."""
+    t = len(taps) // 2
+    norm_y, norm_x = _edge_norm(h, taps), _edge_norm(w, taps)
+    rows = sum(tap * padded[pad - t + i:pad - t + i + h, pad:pad + w] for i, tap in enumerate(taps))
+    rows = jnp.pad(rows * norm_y[:, None], ((0, 0), (t, t)))  # [h, w + 2 t]
+    out = sum(tap * rows[:, i:i + w] for i, tap in enumerate(taps)) * norm_x[None, :]
+    extra_y, extra_x = -h % 2, -w % 2
+    return jnp.pad(out, ((margin, margin + extra_y), (margin, margin + extra_x)), constant_values=-jnp.inf)
 
 
 def noise_mesh(filtered, bg_mesh, plan: ExtractPlan):
@@ -214,7 +251,7 @@ def noise_mesh(filtered, bg_mesh, plan: ExtractPlan):
     cells, mask = _block_samples(filtered, plan)
     level = _block_sums(upsample(bg_mesh, plan, step=st), (nby, nbx), plan.box_px // st, 1, 0.0)
     sigma = 1.4826 * masked_quantile(jnp.abs(cells - level), mask, 0.5, steps=12, geometric=True)
-    floor = masked_quantile(sigma.reshape(1, -1), np.ones((1, nby * nbx), bool), 0.5, steps=24)[0]
+    floor = small_median(sigma)
     # the median filter removes dips (an estimate low by chance) and lone bumps; a block whose own noise
     # is well above its neighbourhood's (foliage next to clean sky) keeps it: 256 samples measure the
     # MAD to about 6 %, so 1.3 x is not chance
@@ -231,8 +268,9 @@ def _is_peak(c, before, after):
     return (c > before) & (c >= after)
 
 
-def find_peaks(filtered, bg_tiles, sigma_tiles, plan: ExtractPlan, knobs: Knobs):
-    """The ``capacity`` most significant local maxima of ``filtered [H, W]`` at or above the threshold.
+def find_peaks(filtered, margin: int, bg_tiles, sigma_tiles, plan: ExtractPlan, knobs: Knobs):
+    """The ``capacity`` most significant local maxima of ``filtered`` at or above the threshold: the
+    ``[H, W]`` frame in a border of -inf ``margin >= 1`` pixels wide (:func:`filter_frame`).
 
     A peak of the filtered frame (:func:`_is_peak` over the 8 neighbours: a smooth background does not
     move a star's maximum) counts when its S/N, ``(filtered - background) / sigma``, reaches
@@ -246,10 +284,10 @@ def find_peaks(filtered, bg_tiles, sigma_tiles, plan: ExtractPlan, knobs: Knobs)
     Returns ``(py, px)`` int32 ``[C]`` (row, column of the peak pixel; 0 in empty slots), ``snr`` ``[C]``
     (descending; -inf in empty slots), and ``n_peaks`` (all peaks above the threshold, measured or not).
     """
-    h, w = filtered.shape
+    h, w = plan.height_px, plan.width_px
     h2, w2 = -(-h // 2), -(-w // 2)
-    p = jnp.pad(filtered, ((1, 1 + 2 * h2 - h), (1, 1 + 2 * w2 - w)), constant_values=-jnp.inf)
-    hp, wp = 2 * h2, 2 * w2  # the frame padded to whole tiles; p holds one more -inf all round
+    hp, wp = 2 * h2, 2 * w2  # the frame padded to whole tiles; p holds one more pixel all round
+    p = filtered[margin - 1:margin + 1 + hp, margin - 1:margin + 1 + wp]  # -inf beyond the frame
     c = p[1:1 + hp, 1:1 + wp]
     before = functools.reduce(jnp.maximum, [p[0:hp, 0:wp], p[0:hp, 1:1 + wp], p[0:hp, 2:2 + wp],
                                             p[1:1 + hp, 0:wp]])

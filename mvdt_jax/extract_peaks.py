@@ -1,7 +1,7 @@
 """Per-peak measurement of the fast extractor (:mod:`mvdt_jax.extract`): a patch gathered around each
 peak gives its blends, footprint, flux, hot-pixel and clutter tests, and the windowed centroid.
 
-Arrays are ``[C, ...]`` over the C peak slots of one frame (vmapped by :mod:`mvdt_jax.extract`);
+Arrays are ``[C, ...]`` over the C peak slots of one frame (batched by :mod:`mvdt_jax.extract`);
 patches are ``[C, P, P]`` with ``P = 2 r + 1`` around the peak pixel, in the frame's pixel units.
 """
 
@@ -18,7 +18,7 @@ from jax import lax
 if TYPE_CHECKING:  # annotations only: extract imports these modules
     from .extract import ExtractPlan, Knobs
 
-from .extract_frame import masked_quantile, mesh_at
+from .extract_frame import masked_quantile, mesh_patches
 
 FLAG_NEIGHBOUR = 1  # a brighter, resolved peak lies within the patch: kept apart, its light may bias the flux
 FLAG_TRUNCATED = 2  # the measurement patch crosses the frame border
@@ -32,14 +32,15 @@ WINDOW_ITERATIONS = 5  # the windowed centroid moves by under 1e-3 px after 5 it
 _WINDOW_NSIG = 4.0  # the window reaches 4 sigma (SExtractor's WINPOS_NSIG)
 
 
-def _windows(a, py, px, r: int):
-    """The ``(2 r + 1)^2`` patches of ``a [H, W]`` centred on ``(py, px)``: ``[C, P, P]`` (0 off the
-    frame) and the in-frame mask. One slice per peak of a zero-padded copy: a gather of every pixel
-    costs several times more on a CPU."""
-    h, w = a.shape
+def _windows(padded, pad: int, py, px, r: int, h: int, w: int):
+    """The ``(2 r + 1)^2`` patches centred on ``(py, px)`` of an ``[h, w]`` frame given with ``pad >= r``
+    pixels all round: ``[C, P, P]`` and the in-frame mask. One slice per peak: a gather of every
+    pixel costs several times more on a CPU."""
     size = 2 * r + 1
-    padded = jnp.pad(a, r)
-    win = jax.vmap(lambda y, x: lax.dynamic_slice(padded, (y, x), (size, size)))(py, px)
+    def one(y, x):
+        return lax.dynamic_slice(padded, (y + pad - r, x + pad - r), (size, size))
+
+    win = jax.vmap(one)(py, px)
     off = np.arange(-r, r + 1)
     iny = (py[:, None] + off >= 0) & (py[:, None] + off < h)
     inx = (px[:, None] + off >= 0) & (px[:, None] + off < w)
@@ -48,46 +49,53 @@ def _windows(a, py, px, r: int):
 
 def windowed_centroid(values, inside, x0, y0, sig, gx, gy, iterations: int = WINDOW_ITERATIONS):
     """SExtractor's windowed centroid (XWIN) in patches: ``x <- x + 2 sum(w I dx) / sum(w I)`` with
-    ``w = exp(-d^2 / 2 sig^2)`` over the pixels within ``4 sig``, iterated from ``(x0, y0)``.
+    ``w = exp(-d^2 / 2 sig^2)``, iterated from ``(x0, y0)``.
 
     values, inside ``[C, P, P]``; x0, y0, sig ``[C]`` (patch coordinates, pixels); gx, gy ``[P, P]`` pixel
-    offsets. The factor 2 makes the iteration converge on the centre of a Gaussian star (the weighted
-    mean of a Gaussian under a Gaussian window of the same width lies halfway). Returns ``(x, y, ok)``:
-    ok is False where the weighted sum was not positive at some step.
+    offsets (a patch of radius about ``4 sig``: SExtractor's window reaches ``4 sig`` too, here as a
+    square, so that the Gaussian factorises into a row and a column weight and each step costs two
+    short exponentials per pixel row instead of one per pixel). The factor 2 makes the iteration
+    converge on the centre of a Gaussian star (the weighted mean of a Gaussian under a Gaussian window
+    of the same width lies halfway). Returns ``(x, y, ok)``: ok is False where the weighted sum was
+    not positive at some step.
     """
-    s2 = (sig * sig)[:, None, None]
-    reach2 = (_WINDOW_NSIG ** 2) * s2
+    img = jnp.where(inside, values, 0.0)
+    cols, rows = jnp.asarray(gx[0]), jnp.asarray(gy[:, 0])  # [P] column and row offsets
+    inv2s2 = (0.5 / (sig * sig))[:, None]
 
     def step(_, state):
         x, y, ok = state
-        dx = gx[None] - x[:, None, None]
-        dy = gy[None] - y[:, None, None]
-        d2 = dx * dx + dy * dy
-        wi = jnp.where(inside & (d2 < reach2), jnp.exp(-0.5 * d2 / s2), 0.0) * values
-        den = jnp.sum(wi, axis=(1, 2))
+        dxs, dys = cols[None, :] - x[:, None], rows[None, :] - y[:, None]  # [C, P]
+        wx, wy = jnp.exp(-dxs * dxs * inv2s2), jnp.exp(-dys * dys * inv2s2)
+        u = jnp.sum(img * wx[:, None, :], axis=2)  # [C, P]: each row weighted along x
+        v = jnp.sum(img * (wx * dxs)[:, None, :], axis=2)
+        den = jnp.sum(wy * u, axis=1)
         good = den > 0
         safe = jnp.where(good, den, 1.0)
-        x = jnp.where(good, x + 2.0 * jnp.sum(wi * dx, axis=(1, 2)) / safe, x)
-        y = jnp.where(good, y + 2.0 * jnp.sum(wi * dy, axis=(1, 2)) / safe, y)
+        x = jnp.where(good, x + 2.0 * jnp.sum(wy * v, axis=1) / safe, x)
+        y = jnp.where(good, y + 2.0 * jnp.sum(wy * dys * u, axis=1) / safe, y)
         return x, y, ok & good
 
-    return lax.fori_loop(0, iterations, step, (x0, y0, jnp.ones_like(x0, bool)))
+    # a few steps on K small patches: unrolled, they fuse into a handful of kernels
+    return lax.fori_loop(0, iterations, step, (x0, y0, jnp.ones_like(x0, bool)), unroll=True)
 
 
 def _patch_grid(r: int) -> tuple:
-    """Offsets ``(oy, ox)`` int32 ``[P, P]`` of a patch of radius ``r`` and the flat indices of its border."""
+    """Offsets ``(oy, ox)`` int32 ``[P, P]`` of a patch of radius ``r``."""
     off = np.arange(-r, r + 1, dtype=np.int32)
     oy, ox = np.meshgrid(off, off, indexing="ij")
-    border = np.flatnonzero(((np.abs(oy) == r) | (np.abs(ox) == r)).reshape(-1))
-    return oy, ox, border
+    return oy, ox
 
 
-def measure(img, bg_mesh, filtered, sigma_c, py, px, alive, plan: ExtractPlan, knobs: Knobs) -> dict:
+def measure(img, filtered, pads: tuple, bg_mesh, sigma_c, py, px, alive, plan: ExtractPlan,
+            knobs: Knobs) -> dict:
     """Blends, footprint, flux, isophotal centroid and rejection of each peak, from a patch around it.
 
-    img, filtered ``[H, W]`` (raw and matched-filtered frames), bg_mesh ``[nby, nbx]`` (the background,
-    interpolated at the patch pixels); sigma_c ``[C]`` the filtered noise at each peak; py, px ``[C]``
-    int32 peak pixels in descending S/N; alive ``[C]`` bool (a peak in the slot). Returns a dict of
+    img, filtered: the raw and matched-filtered ``[H, W]`` frames with ``pads = (img pad, filtered
+    pad)`` pixels all round (at least the patch radius; masked by ``inside``); bg_mesh
+    ``[nby, nbx]`` (the background, interpolated at the patch pixels); sigma_c ``[C]`` the filtered
+    noise at each peak; py, px ``[C]`` int32 peak pixels in descending S/N; alive ``[C]`` bool (a peak
+    in the slot). Returns a dict of
     ``[C]`` arrays -- x, y (isophotal centroid, pixels), flux, peak, npix, flag, reason (index into
     :data:`KERNEL_REASONS`; -1 kept, -2 not a detection: footprint below ``min_area_px``; -3 empty
     slot), px, py -- and the patches ``vals``, ``inside`` ``[C, P, P]`` (background-subtracted pixels,
@@ -98,13 +106,13 @@ def measure(img, bg_mesh, filtered, sigma_c, py, px, alive, plan: ExtractPlan, k
     moves this centroid nor adds to this flux.
     """
     r = plan.patch_radius_px
-    oy, ox, border = _patch_grid(r)
+    oy, ox = _patch_grid(r)
     gy, gx = oy.astype(np.float32), ox.astype(np.float32)
-    raw, inside = _windows(img, py, px, r)  # [C, P, P]
-    bg = mesh_at(bg_mesh, plan, (py[:, None, None] + oy).astype(jnp.float32),
-                 (px[:, None, None] + ox).astype(jnp.float32))
+    h, w = plan.height_px, plan.width_px
+    raw, inside = _windows(img, pads[0], py, px, r, h, w)  # [C, P, P]
+    bg = mesh_patches(bg_mesh, plan, py, px, np.arange(-r, r + 1))
     vals = jnp.where(inside, raw - bg, 0.0)
-    filt = jnp.where(inside, _windows(filtered, py, px, r)[0] - bg, 0.0)  # the filtered background: bg
+    filt = jnp.where(inside, _windows(filtered, pads[1], py, px, r, h, w)[0] - bg, 0.0)  # filtered bg: bg
     centre = filt[:, r, r]
 
     merged, resolved_nb, crowded, ny, nx, near = _neighbours(filt, centre, sigma_c, py, px, alive, r, knobs)
@@ -121,8 +129,7 @@ def measure(img, bg_mesh, filtered, sigma_c, py, px, alive, plan: ExtractPlan, k
     y = py.astype(jnp.float32) + jnp.sum(wts * gy, axis=(1, 2)) / safe
 
     hot, peak, raw_peak = _hot_pixel(vals, raw, r, knobs)
-    compact = _stands_out(filt, inside, centre, sigma_c, border, knobs)
-    w, h = plan.width_px, plan.height_px
+    compact = _stands_out(filt, inside, centre, sigma_c, knobs)
     edge = (jnp.minimum(x, y) < knobs.edge_px) | (x > w - 1 - knobs.edge_px) | (y > h - 1 - knobs.edge_px)
     tests = [~(jnp.isfinite(flux) & (flux > 0)), ~compact | crowded, hot, raw_peak >= knobs.saturation,
              merged, edge]
@@ -196,16 +203,17 @@ def _hot_pixel(vals, raw, r: int, knobs: Knobs) -> tuple:
     return hot, peak, raw_peak
 
 
-def _stands_out(filt, inside, centre, sigma_c, border, knobs: Knobs):
+def _stands_out(filt, inside, centre, sigma_c, knobs: Knobs):
     """Whether each peak stands out from its surroundings ``[C]``: above the median of the patch border
     by ``compactness`` of its height (a slope or a lit object raises its border as much as its centre),
     and by ``threshold_sigma`` times the border's spread where that exceeds the noise by more than its
     own uncertainty could explain (64 correlated border pixels measure it to about 20 %): in foliage,
     on a roof or in cloud the surroundings themselves are full of bright spots."""
-    n = filt.shape[0]
-    ring_vals = filt.reshape(n, -1)[:, border]
-    ring_in = inside.reshape(n, -1)[:, border]
-    ring = masked_quantile(ring_vals, ring_in, 0.5, steps=14)
+    def edge(a):  # the patch's border, by slices (a static gather costs more)
+        return jnp.concatenate([a[:, 0, :], a[:, -1, :], a[:, 1:-1, 0], a[:, 1:-1, -1]], axis=1)
+
+    ring_vals, ring_in = edge(filt), edge(inside)
+    ring = masked_quantile(ring_vals, ring_in, 0.5, steps=12)  # to range / 4096
     ring = jnp.where(jnp.isfinite(ring), ring, 0.0)
     spread = 1.4826 * masked_quantile(jnp.abs(ring_vals - ring[:, None]), ring_in, 0.5, steps=9,
                                       geometric=True)  # to 3.3 %: enough for a factor 1.5
@@ -229,7 +237,7 @@ def refine(m: dict, idx, plan: ExtractPlan) -> tuple:
     sig = plan.filter_sigma_px
     rw = min(plan.patch_radius_px, int(math.ceil(_WINDOW_NSIG * sig)))
     r = plan.patch_radius_px
-    oy, ox, _ = _patch_grid(rw)
+    oy, ox = _patch_grid(rw)
     cx, cy = m["px"][idx].astype(jnp.float32), m["py"][idx].astype(jnp.float32)  # the peak pixels
     x0, y0 = m["x"][idx] - cx, m["y"][idx] - cy  # the isophotal centroid, in patch coordinates
     sub = (slice(None), slice(r - rw, r + rw + 1), slice(r - rw, r + rw + 1))

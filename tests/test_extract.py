@@ -171,7 +171,9 @@ def test_find_peaks_matches_numpy():
     bg = np.full((19, 27), 0.1, np.float32)
     sig = np.full((19, 27), 0.2, np.float32)
     plan = ex.make_plan(h, w, capacity=64, threshold_sigma=3.0)
-    py, px, snr, n = ex.find_peaks(jnp.asarray(f), jnp.asarray(bg), jnp.asarray(sig), plan, ex.knobs_of(plan))
+    # in a border of -inf, with whole 2 x 2 tiles, as filter_frame hands it over
+    framed = jnp.pad(jnp.asarray(f), ((1, 1 + h % 2), (1, 1 + w % 2)), constant_values=-np.inf)
+    py, px, snr, n = ex.find_peaks(framed, 1, jnp.asarray(bg), jnp.asarray(sig), plan, ex.knobs_of(plan))
     ref = _numpy_peaks(f, (f - 0.1) / 0.2, 3.0)
     assert (10, 20) in ref and (10, 21) not in ref and (0, 0) in ref and (h - 1, w - 1) in ref
     assert int(n) == len(ref)
