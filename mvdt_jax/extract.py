@@ -63,9 +63,12 @@ and ``valid`` marks the filled ones.
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import functools
 import math
+import os
+import sys
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -164,11 +167,17 @@ class Knobs(NamedTuple):
     deblend: jax.Array
 
 
+def knob_vector(plan: ExtractPlan) -> np.ndarray:
+    """The runtime options of ``plan`` as one float32 vector ``[len(KNOB_FIELDS)]`` (one transfer)."""
+    return np.array([float(getattr(plan, name)) for name in KNOB_FIELDS], np.float32)
+
+
 def knobs_of(plan: ExtractPlan) -> Knobs:
     """The runtime options of ``plan`` as float32 scalars."""
-    return Knobs(*(np.float32(float(getattr(plan, name))) for name in KNOB_FIELDS))
+    return Knobs(*(np.float32(v) for v in knob_vector(plan)))
 
 
+@functools.lru_cache(maxsize=256)
 def static_part(plan: ExtractPlan) -> ExtractPlan:
     """``plan`` with its runtime options reset to the defaults: the key of one compilation."""
     return dataclasses.replace(plan, **{name: getattr(_DEFAULT_PLAN, name) for name in KNOB_FIELDS})
@@ -275,15 +284,12 @@ def extract_one(img, knobs: Knobs, plan: ExtractPlan) -> dict:
     :class:`ExtractResult` fields for one image (``[K]`` arrays and scalars).
     """
     TRACE_COUNT[0] += 1
-    # the raw frame is padded once (for the patches and the filter), the filtered frame is written once
-    # in a border of the patch radius; every later stage reads slices of these two. The filter of the
-    # smooth (piecewise linear) background is the background itself: the filtered frame is not
-    # background-subtracted, each stage subtracts the interpolated mesh where it reads
-    r, t = plan.patch_radius_px, len(plan.filter_taps) // 2
+    # the filtered frame is written once, in a border of the patch radius; every later stage reads
+    # slices of it. The filter of the smooth (piecewise linear) background is the background itself:
+    # the filtered frame is not background-subtracted, each stage subtracts the mesh where it reads
+    r = plan.patch_radius_px
     h, w = plan.height_px, plan.width_px
-    pad = max(r, t)
-    padded = jnp.pad(img, pad)
-    filtered_r = filter_frame(padded, pad, plan.filter_taps, h, w, r)
+    filtered_r = filter_frame(img, plan.filter_taps, r)
     filtered = filtered_r[r:r + h, r:r + w]
     bg_mesh = background_mesh(filtered, plan)
     sig_mesh, sig_floor = noise_mesh(filtered, bg_mesh, plan)
@@ -291,7 +297,7 @@ def extract_one(img, knobs: Knobs, plan: ExtractPlan) -> dict:
     py, px, snr, n_peaks = find_peaks(filtered_r, r, upsample(bg_mesh, plan, 2, 0.5), sig_tiles, plan, knobs)
     alive = snr > -jnp.inf
     sigma_c = sig_tiles[py // 2, px // 2]  # the noise the peak was detected against
-    m = measure(padded, filtered_r, (pad, r), bg_mesh, sigma_c, py, px, alive, plan, knobs)
+    m = measure(img, filtered_r, r, bg_mesh, sigma_c, py, px, alive, plan, knobs)
 
     reason = m["reason"]
     keep = reason == -1
@@ -315,6 +321,32 @@ def extract_one(img, knobs: Knobs, plan: ExtractPlan) -> dict:
         noise_px=sig_floor / plan.noise_gain)
 
 
+_MALLOC_KEEP_BYTES = 256 << 20  # freed heap memory glibc keeps for the next call (see _keep_freed_memory)
+
+
+@functools.lru_cache(maxsize=1)
+def _keep_freed_memory() -> bool:
+    """Ask glibc to serve the kernel's frame-sized temporaries from its heap and keep them between calls.
+
+    XLA's CPU runtime allocates each call's temporary buffers (several frames' worth, megabytes each)
+    with malloc, which by default maps every block above a dynamic threshold fresh from the kernel and
+    returns it on free: each call then faults its pages in again (about 2,700 minor faults and 6-7 ms
+    of system time per 1024 x 768 frame on the development machine, for 10 ms of work). With mmap
+    up to 32 MiB off and 256 MiB of freed heap kept, a repeated call reuses its memory (0 faults, about
+    half the wall time; ``resource.getrusage`` before and after 20 calls). Process-wide, done once, on
+    the first fast extraction; ``MVDT_JAX_KEEP_MALLOC=0`` leaves malloc alone. Returns whether it was set.
+    """
+    if os.environ.get("MVDT_JAX_KEEP_MALLOC", "1") == "0" or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc's mallopt parameters
+        return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold,
+                                                                                       _MALLOC_KEEP_BYTES))
+    except (OSError, AttributeError):  # not glibc (musl, another libc): nothing to tune
+        return False
+
+
 @functools.lru_cache(maxsize=64)
 def _compiled(plan: ExtractPlan, backend: str):
     """The jitted batch kernel of a static plan (see :func:`static_part`): ``(images, knobs)``.
@@ -324,11 +356,16 @@ def _compiled(plan: ExtractPlan, backend: str):
     to its bucket are skipped by ``lax.cond``): a frame's passes then stay in the cache, where the
     vmapped passes over 4 frames at once ran at half the speed per frame (4 ESA frames on this 2-core
     machine, minimum of 10 calls: 20 ms per frame vmapped, 10 ms in lax.map and in single calls)."""
-    one = functools.partial(extract_one, plan=plan)
-    if backend != "cpu":
-        return jax.jit(lambda images, knobs, n_real: jax.vmap(one, in_axes=(0, None))(images, knobs))
+    def one(img, knobs):
+        return extract_one(img, knobs, plan)
 
-    def frames(images, knobs, n_real):
+    if backend != "cpu":
+        return jax.jit(lambda images, vec, n_real: jax.vmap(one, in_axes=(0, None))(images, Knobs(*vec)))
+
+    def frames(images, vec, n_real):
+        knobs = Knobs(*vec)
+        if images.shape[0] == 1:  # no loop: XLA splits a loop-free frame's passes over the cores
+            return jax.tree_util.tree_map(lambda a: a[None], one(images[0], knobs))
         blank = jax.eval_shape(one, images[0], knobs)
 
         def each(args):  # the blank frames that pad a batch to its bucket cost nothing here
@@ -362,13 +399,16 @@ def extract_batch(images, plan: ExtractPlan) -> ExtractResult:
     if a.dtype.kind not in "biuf":
         raise ValueError(f"pixel type {a.dtype} is not a real number")
     a = a.astype(np.float32, copy=False)
-    finite = np.isfinite(a)
-    if not finite.all():  # as read_image does: the median of the finite pixels (a blank frame if none)
-        a = a.copy()
+    if a.size and not np.isfinite(a.max() - a.min()):  # NaN or inf somewhere (or a range beyond float32)
+        a = a.copy()  # as read_image does: the median of the finite pixels (a blank frame if none)
+        finite = np.isfinite(a)
         for i in np.flatnonzero(~finite.reshape(len(a), -1).all(axis=1)):  # only the images with NaN/inf
             a[i][~finite[i]] = np.median(a[i][finite[i]]) if finite[i].any() else 0.0
-    fn = _compiled(static_part(plan), jax.default_backend())
-    knobs = knobs_of(plan)
+    backend = jax.default_backend()
+    if backend == "cpu":
+        _keep_freed_memory()
+    fn = _compiled(static_part(plan), backend)
+    knobs = knob_vector(plan)
     parts = []
     for start in range(0, a.shape[0], _MAX_BATCH):
         chunk = a[start:start + _MAX_BATCH]

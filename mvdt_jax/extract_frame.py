@@ -162,14 +162,15 @@ def upsample(mesh, plan: ExtractPlan, step: int = 1, offset: float = 0.0):
     """``mesh [nby, nbx]`` on the grid of pixels ``(step * i + offset, step * j + offset)`` covering the
     frame (``ceil(H / step) x ceil(W / step)``), bilinear between block centres.
 
-    Two small matrix products, ``(ay @ mesh) @ ax`` with a few dozen inner terms. The first is written
-    ``(mesh.T @ ay.T).T`` so that, vmapped, the large second product comes out in the frame's natural
-    layout (else XLA transposes the result: a copy as large as the grid)."""
+    Two matrix products with a few dozen inner terms; the large one (as large as the grid) runs over
+    the mesh's shorter side. The products are written so that, vmapped, the large one comes out in the
+    frame's natural layout (else XLA transposes the result: a copy as large as the grid)."""
     h, w = -(-plan.height_px // step), -(-plan.width_px // step)
-    ay = _interp_matrix(step * np.arange(h) + offset, plan.height_px, plan.box_px)  # [nby, h]
-    ax = _interp_matrix(step * np.arange(w) + offset, plan.width_px, plan.box_px)  # [nbx, w]
-    rows = (mesh.T @ jnp.asarray(ay)).T  # [h, nbx]
-    return rows @ jnp.asarray(ax)
+    ay = jnp.asarray(_interp_matrix(step * np.arange(h) + offset, plan.height_px, plan.box_px))  # [nby, h]
+    ax = jnp.asarray(_interp_matrix(step * np.arange(w) + offset, plan.width_px, plan.box_px))  # [nbx, w]
+    if mesh.shape[0] <= mesh.shape[1]:
+        return ay.T @ (mesh @ ax)  # [h, nby] @ [nby, w]
+    return (mesh.T @ ay).T @ ax  # [h, nbx] @ [nbx, w]
 
 
 def _axis_weights(pos, n_px: int, box: int):
@@ -220,24 +221,41 @@ def smooth(a, taps: tuple):
     """``a [H, W]`` convolved with the separable kernel ``outer(taps, taps)``; near the border the taps
     that fall off the frame are dropped and the rest renormalised (as :func:`filter_frame`)."""
     h, w = a.shape
+    return filter_frame(a, taps, 0)[:h, :w]
+
+
+def _row_pass(a, taps: tuple):
+    """``a [h, w]`` filtered along axis 0 with zeros beyond its first and last rows: the inner rows by
+    shifted slices, the ``t`` rows at each end one by one (no padded copy of the frame)."""
+    h = a.shape[0]
     t = len(taps) // 2
-    return filter_frame(jnp.pad(a, t), t, taps, h, w, 0)[:h, :w]
+    if h <= 2 * t:
+        p = jnp.pad(a, ((t, t), (0, 0)))
+        return sum(tap * p[i:i + h] for i, tap in enumerate(taps))
+
+    def one(y):  # row y of the output, from the rows of a that exist
+        return sum(tap * a[y + i - t] for i, tap in enumerate(taps) if 0 <= y + i - t < h)
+
+    inner = sum(tap * a[i:i + h - 2 * t] for i, tap in enumerate(taps))
+    top = jnp.stack([one(y) for y in range(t)])
+    bottom = jnp.stack([one(y) for y in range(h - t, h)])
+    return jnp.concatenate([top, inner, bottom])
 
 
-def filter_frame(padded, pad: int, taps: tuple, h: int, w: int, margin: int):
-    """The matched filter of an ``[h, w]`` frame handed over with ``pad >= t`` zero pixels all round
-    (``t`` the taps' radius), renormalised where taps fall off the frame, set in a border of -inf
-    ``margin`` pixels wide (one more row / column for an odd size: whole 2 x 2 tiles):
-    ``[2 ceil(h/2) + 2 margin, 2 ceil(w/2) + 2 margin]``. The peak search reads its inner ring, the
-    patches its margin, the background samples its interior.
+def filter_frame(img, taps: tuple, margin: int):
+    """The matched filter of the frame ``img [h, w]``, renormalised where the taps fall off the frame,
+    set in a border of -inf ``margin`` pixels wide (one more row / column for an odd size: whole 2 x 2
+    tiles): ``[2 ceil(h/2) + 2 margin, 2 ceil(w/2) + 2 margin]``. The peak search reads its inner ring,
+    the patches its margin, the background samples its interior.
 
     Zero padding and a static weight (replicating the edge is a concatenation: a full extra copy).
-    Both passes end in a padding because XLA writes a padding out: the pass before it is computed
-    once, where fused into the 5 (or 9) shifted reads that follow it would be computed at each."""
+    Each pass ends in a padding because XLA writes a padding out: the pass before it is computed once,
+    where fused into the 5 (or 9) shifted reads that follow it would be computed at each; the frame
+    itself is never copied."""
+    h, w = img.shape
     t = len(taps) // 2
     norm_y, norm_x = _edge_norm(h, taps), _edge_norm(w, taps)
-    rows = sum(tap * padded[pad - t + i:pad - t + i + h, pad:pad + w] for i, tap in enumerate(taps))
-    rows = jnp.pad(rows * norm_y[:, None], ((0, 0), (t, t)))  # [h, w + 2 t]
+    rows = jnp.pad(_row_pass(img, taps) * norm_y[:, None], ((0, 0), (t, t)))  # [h, w + 2 t]
     out = sum(tap * rows[:, i:i + w] for i, tap in enumerate(taps)) * norm_x[None, :]
     extra_y, extra_x = -h % 2, -w % 2
     return jnp.pad(out, ((margin, margin + extra_y), (margin, margin + extra_x)), constant_values=-jnp.inf)
@@ -287,22 +305,34 @@ def find_peaks(filtered, margin: int, bg_tiles, sigma_tiles, plan: ExtractPlan, 
     h, w = plan.height_px, plan.width_px
     h2, w2 = -(-h // 2), -(-w // 2)
     hp, wp = 2 * h2, 2 * w2  # the frame padded to whole tiles; p holds one more pixel all round
-    p = filtered[margin - 1:margin + 1 + hp, margin - 1:margin + 1 + wp]  # -inf beyond the frame
-    c = p[1:1 + hp, 1:1 + wp]
-    before = functools.reduce(jnp.maximum, [p[0:hp, 0:wp], p[0:hp, 1:1 + wp], p[0:hp, 2:2 + wp],
-                                            p[1:1 + hp, 0:wp]])
-    after = functools.reduce(jnp.maximum, [p[1:1 + hp, 2:2 + wp], p[2:2 + hp, 0:wp], p[2:2 + hp, 1:1 + wp],
-                                           p[2:2 + hp, 2:2 + wp]])
+    m = margin
+
+    def at(a, b, dy, dx):  # the pixels (2 i + a + dy, 2 j + b + dx) of every tile (i, j): [h2, w2]
+        y0, x0 = m + a + dy, m + b + dx
+        return filtered[y0:y0 + hp:2, x0:x0 + wp:2]
+
     inv_sigma = jnp.where(sigma_tiles > 0, 1.0 / jnp.maximum(sigma_tiles, jnp.finfo(jnp.float32).tiny), 0.0)
-    snr = (c.reshape(h2, 2, w2, 2) - bg_tiles[:, None, :, None]) * inv_sigma[:, None, :, None]
-    ok = _is_peak(c, before, after).reshape(h2, 2, w2, 2) & (snr >= knobs.threshold_sigma)
-    best = jnp.max(jnp.where(ok, snr, -jnp.inf), axis=(1, 3))  # [h2, w2], a reduction: written once
-    n_peaks = jnp.sum(jnp.sum(best > -jnp.inf, axis=1, dtype=jnp.int32))  # by rows: one short reduction each
-    top, tile = lax.top_k(best.reshape(-1), min(plan.capacity, h2 * w2))
+
+    def score(a, b):  # the S/N of the tiles' pixel (a, b) where it is a peak, else -inf
+        c = at(a, b, 0, 0)
+        before = functools.reduce(jnp.maximum, [at(a, b, -1, -1), at(a, b, -1, 0), at(a, b, -1, 1),
+                                                at(a, b, 0, -1)])
+        after = functools.reduce(jnp.maximum, [at(a, b, 0, 1), at(a, b, 1, -1), at(a, b, 1, 0),
+                                               at(a, b, 1, 1)])
+        snr = (c - bg_tiles) * inv_sigma
+        return jnp.where(_is_peak(c, before, after) & (snr >= knobs.threshold_sigma), snr, -jnp.inf)
+
+    # the four pixels of each tile as strided views: no full-size S/N map is written and read back
+    # (large frames fall out of the cache)
+    best = functools.reduce(jnp.maximum, [score(a, b) for a in (0, 1) for b in (0, 1)]).reshape(-1)
+    # (XLA computes it twice, fused into the count and into the selection's input: cheaper, measured,
+    # than every way found to make it write it out once)
+    n_peaks = jnp.sum(jnp.sum((best > -jnp.inf).reshape(h2, w2), axis=1, dtype=jnp.int32))
+    top, tile = lax.top_k(best, min(plan.capacity, h2 * w2))
     ti, tj = tile // w2, tile % w2
-    # the tile's 2 x 2 pixels and their neighbours: rows 2 ti - 1 .. 2 ti + 2 of the frame, = p rows 2 ti ..
-    win = p[(2 * ti)[:, None, None] + np.arange(4)[None, :, None],
-            (2 * tj)[:, None, None] + np.arange(4)[None, None, :]]  # [C, 4, 4]
+    # the tile's 2 x 2 pixels and their neighbours: rows 2 ti - 1 .. 2 ti + 2 of the frame
+    win = filtered[(m - 1 + 2 * ti)[:, None, None] + np.arange(4)[None, :, None],
+                   (m - 1 + 2 * tj)[:, None, None] + np.arange(4)[None, None, :]]  # [C, 4, 4]
     nb = [[win[:, 1 + dy:3 + dy, 1 + dx:3 + dx] for dx in (-1, 0, 1)] for dy in (-1, 0, 1)]
     peak4 = _is_peak(nb[1][1], functools.reduce(jnp.maximum, [nb[0][0], nb[0][1], nb[0][2], nb[1][0]]),
                      functools.reduce(jnp.maximum, [nb[1][2], nb[2][0], nb[2][1], nb[2][2]]))

@@ -37,14 +37,31 @@ def _windows(padded, pad: int, py, px, r: int, h: int, w: int):
     pixels all round: ``[C, P, P]`` and the in-frame mask. One slice per peak: a gather of every
     pixel costs several times more on a CPU."""
     size = 2 * r + 1
+
     def one(y, x):
         return lax.dynamic_slice(padded, (y + pad - r, x + pad - r), (size, size))
 
     win = jax.vmap(one)(py, px)
+    return win, _inside(py, px, r, h, w)
+
+
+def _inside(py, px, r: int, h: int, w: int):
+    """``[C, P, P]``: the patch pixels that lie in the ``[h, w]`` frame."""
     off = np.arange(-r, r + 1)
     iny = (py[:, None] + off >= 0) & (py[:, None] + off < h)
     inx = (px[:, None] + off >= 0) & (px[:, None] + off < w)
-    return win, iny[:, :, None] & inx[:, None, :]
+    return iny[:, :, None] & inx[:, None, :]
+
+
+def _gather(a, py, px, r: int):
+    """The patches of the unpadded frame ``a [h, w]``: ``[C, P, P]`` (0 off the frame) and the in-frame
+    mask, pixel by pixel: cheaper than a padded copy of a large frame for a few hundred patches."""
+    h, w = a.shape
+    off = np.arange(-r, r + 1)
+    yy = jnp.clip(py[:, None] + off, 0, h - 1)
+    xx = jnp.clip(px[:, None] + off, 0, w - 1)
+    inside = _inside(py, px, r, h, w)
+    return jnp.where(inside, a[yy[:, :, None], xx[:, None, :]], 0.0), inside
 
 
 def windowed_centroid(values, inside, x0, y0, sig, gx, gy, iterations: int = WINDOW_ITERATIONS):
@@ -87,12 +104,12 @@ def _patch_grid(r: int) -> tuple:
     return oy, ox
 
 
-def measure(img, filtered, pads: tuple, bg_mesh, sigma_c, py, px, alive, plan: ExtractPlan,
+def measure(img, filtered, pad: int, bg_mesh, sigma_c, py, px, alive, plan: ExtractPlan,
             knobs: Knobs) -> dict:
     """Blends, footprint, flux, isophotal centroid and rejection of each peak, from a patch around it.
 
-    img, filtered: the raw and matched-filtered ``[H, W]`` frames with ``pads = (img pad, filtered
-    pad)`` pixels all round (at least the patch radius; masked by ``inside``); bg_mesh
+    img: the raw ``[H, W]`` frame; filtered: the matched-filtered one with ``pad >= r`` pixels all round
+    (:func:`mvdt_jax.extract_frame.filter_frame`; masked here); bg_mesh
     ``[nby, nbx]`` (the background, interpolated at the patch pixels); sigma_c ``[C]`` the filtered
     noise at each peak; py, px ``[C]`` int32 peak pixels in descending S/N; alive ``[C]`` bool (a peak
     in the slot). Returns a dict of
@@ -109,10 +126,10 @@ def measure(img, filtered, pads: tuple, bg_mesh, sigma_c, py, px, alive, plan: E
     oy, ox = _patch_grid(r)
     gy, gx = oy.astype(np.float32), ox.astype(np.float32)
     h, w = plan.height_px, plan.width_px
-    raw, inside = _windows(img, pads[0], py, px, r, h, w)  # [C, P, P]
+    raw, inside = _gather(img, py, px, r)  # [C, P, P]
     bg = mesh_patches(bg_mesh, plan, py, px, np.arange(-r, r + 1))
     vals = jnp.where(inside, raw - bg, 0.0)
-    filt = jnp.where(inside, _windows(filtered, pads[1], py, px, r, h, w)[0] - bg, 0.0)  # filtered bg: bg
+    filt = jnp.where(inside, _windows(filtered, pad, py, px, r, h, w)[0] - bg, 0.0)  # filtered bg: bg
     centre = filt[:, r, r]
 
     merged, resolved_nb, crowded, ny, nx, near = _neighbours(filt, centre, sigma_c, py, px, alive, r, knobs)
