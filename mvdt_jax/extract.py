@@ -101,17 +101,18 @@ from .extract_peaks import (  # noqa: F401
 from .image import REJECT_REASONS, Centroids
 
 _SAMPLES_PER_BLOCK_SIDE = 16  # background and noise: the median of 16 x 16 filtered pixels per block
-_MAX_BATCH = 8  # larger batches run in chunks of 8 images (memory: about 20 arrays of the frame each)
+_MAX_BATCH = 8  # larger batches run in chunks of 8 images (vmapped, memory grows with the chunk)
 
 TRACE_COUNT = [0]  # traces of the kernel (one per compilation): tests check a same-shape call adds none
 
 
 @dataclass(frozen=True)
 class ExtractPlan:
-    """Every static choice of one compilation (hashable): frame size, capacities and options.
+    """Every choice of an extraction (hashable): frame size, capacities and options.
 
     Build it with :func:`make_plan`, which checks the options; the fields are in pixels where they say
-    ``_px`` and in noise sigmas (of the filtered frame) where they say ``_sigma``.
+    ``_px`` and in noise sigmas (of the filtered frame) where they say ``_sigma``. The fields named in
+    :data:`KNOB_FIELDS` are runtime scalars of the kernel; the others are static (a compilation each).
     """
 
     height_px: int
@@ -189,12 +190,21 @@ def make_plan(height_px: int, width_px: int, *, threshold_sigma: float = 5.0, mi
               saturation: float | None = None, background_box_px: int = 64, filter_sigma_px: float = 1.0,
               patch_radius_px: int = 8, deblend: bool = True, dip_sigma: float = 3.0,
               dip_fraction: float = 0.05, compactness: float = 0.5) -> ExtractPlan:
-    """The static plan of one frame size and set of options (see the module docstring for each stage).
+    """The plan of one frame size and set of options (the module docstring says what each stage does).
 
-    ``max_sources=None`` returns every star measured (K = capacity); ``capacity`` (default
-    ``max(256, 4 K)``, 1024 without K) is how many peaks are measured: hot pixels and rejected peaks
-    take places too. ``background_box_px`` is shrunk to a quarter of a small frame's side (as the sep
-    path does). Raises ``ValueError`` with one line naming a bad option.
+    Args (those shared with :func:`mvdt_jax.image.extract_centroids` mean the same there):
+        threshold_sigma: detection S/N in the matched-filtered frame; min_area_px: fewest footprint
+            pixels of a detection; max_sources: K, the brightest kept (None: all measured, K =
+            capacity); capacity: peaks measured (default ``max(256, 4 K)``, 1024 without K: hot pixels
+            and rejected peaks take places too; more are counted as ``beyond_capacity``); edge_px,
+            hot_pixel_max_npix, hot_pixel_peak_fraction, saturation (None: off): the rejections;
+            background_box_px: mesh block side (shrunk to a quarter of a small frame's side, as the sep
+            path does); deblend: keep resolved pairs apart (False: merge every secondary peak).
+        filter_sigma_px: the PSF model (matched filter and centroid window), pixels; patch_radius_px:
+            measurement patch; dip_sigma, dip_fraction: the dip that resolves a pair; compactness: the
+            share of its height a peak must stand above its patch border (clutter).
+    Raises:
+        ValueError: one line naming a bad option.
     """
     h, w = int(height_px), int(width_px)
     if h < 1 or w < 1:
