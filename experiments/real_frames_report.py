@@ -10,9 +10,10 @@ from experiments.tables import markdown_table, write_text
 
 # solver key -> how the tables name it
 SOLVERS = {
-    "mvdt-jax": "mvdt-jax (`mj.Solver`, CLI defaults; sep centroids)",
+    "mvdt-jax": "mvdt-jax (`mj.Solver`, CLI defaults; fast-extractor centroids)",
     "mvdt-jax-nofov": "mvdt-jax, FOV not given (searched 4-32°)",
     "mvdt-jax-nobright": "mvdt-jax, chance test without brightness",
+    "mvdt-jax-sep": "mvdt-jax on sep's centroids (the reference extractor)",
     "tetra3rs": "tetra3rs, its own extraction",
     "tetra3rs-ours": "tetra3rs's solver on our centroids",
     "cedar-tetra3rs": "cedar-solve on tetra3rs's centroids",
@@ -23,6 +24,7 @@ SHORT = {
     "mvdt-jax": "mvdt-jax",
     "mvdt-jax-nofov": "ours, FOV not given",
     "mvdt-jax-nobright": "ours, no brightness",
+    "mvdt-jax-sep": "ours, sep centroids",
     "tetra3rs": "tetra3rs",
     "tetra3rs-ours": "tetra3rs on ours",
     "cedar-tetra3rs": "cedar on tetra3rs's",
