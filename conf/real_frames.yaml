@@ -1,5 +1,5 @@
 # mvdt-jax real camera frames side by side (experiments/real_frames.py): every image under data_dir/<folder>/
-# through our path (sep -> mj.Solver), tetra3rs (its extraction, and on our centroids), cedar-solve and
+# through our path (fast extractor -> mj.Solver), tetra3rs (its extraction, and on our centroids), cedar-solve and
 # astrometry.net, scored against the astrometry.net .wcs beside each frame; writes
 # ${out_dir}/{summary.md,summary.json,<frame>.png}.
 #   python experiments/real_frames.py                                   # -> results/real_frames/
@@ -11,14 +11,14 @@ data_dir: null          # folders of frames; null = ../shared/data/real_frames (
 folders:                # per-folder settings, for frames without a .wcs (its FOV is used where there is one)
   esa_tetra3: {fov_deg: 11.4}   # tetra3's README: about 11.4 deg across the 1024 px width
 camera_fov_tolerance: 0.03      # frames of one folder and size whose FOVs differ by more are two cameras
-solvers: [mvdt-jax, mvdt-jax-nofov, mvdt-jax-nobright, tetra3rs, tetra3rs-ours, cedar-tetra3rs, cedar-ours, astrometry.net]
+solvers: [mvdt-jax, mvdt-jax-nofov, mvdt-jax-nobright, mvdt-jax-sep, tetra3rs, tetra3rs-ours, cedar-tetra3rs, cedar-ours, astrometry.net]
 
 ours:                   # our path, as `python -m mvdt_jax identify IMAGE --fov F` runs it
   catalog: hipparcos
   mag_limit: auto       # auto: the CLI's choice for the frames' median number of points; or a V limit
   mode: improved
   parity: physical
-  extraction: {threshold_sigma: 5.0, min_area_px: 5, max_sources: 60}
+  extraction: {method: fast, threshold_sigma: 5.0, min_area_px: 5, max_sources: 60}  # method: fast | sep
 
 tetra3rs:
   extractor: full       # full: tetra3rs.extract_centroids | fast: extract_centroids_fast

@@ -8,8 +8,9 @@ Every image under ``data_dir`` (default ``../shared/data/real_frames``; ORIGIN.m
 folders, sizes and fields of view are found by scanning (:mod:`experiments.real_frames_data`). Per
 frame, each solver of ``solvers`` runs:
 
-- ``mvdt-jax``: :func:`mvdt_jax.image.extract_centroids` (sep, the CLI's defaults), then our solver
-  (:func:`solve_ours`, the one place that calls the library's frame API);
+- ``mvdt-jax``: :func:`mvdt_jax.image.extract_centroids` (the CLI's defaults: the fast extractor), then
+  our solver (:func:`solve_ours`, the one place that calls the library's frame API); ``mvdt-jax-sep``:
+  the same solver on sep's centroids (the reference extractor);
 - ``tetra3rs``: its own extraction and solver; ``tetra3rs-ours``: its solver on our centroids;
 - ``cedar-tetra3rs`` / ``cedar-ours``: cedar-solve on tetra3rs's / our centroids;
 - ``astrometry.net``: ``solve-field`` with a +-20 % scale hint (:mod:`experiments.real_frames_peers`).
@@ -50,6 +51,7 @@ NEEDS = {
     "mvdt-jax": (),
     "mvdt-jax-nofov": (),
     "mvdt-jax-nobright": (),
+    "mvdt-jax-sep": (),
     "tetra3rs": ("tetra3rs",),
     "tetra3rs-ours": ("tetra3rs",),
     "cedar-tetra3rs": ("tetra3rs", "cedar-solve"),
@@ -67,8 +69,9 @@ class RealFramesError(ValueError):
 # (image.py) and the overlay (plot.py) are the other two calls into the library.
 
 
-def extract_ours(image, cfg: dict):
-    """Our centroids of one image: ``(xy_px [K, 2] 0-based, flux [K])``, brightest first."""
+def extract_ours(image, cfg: dict, method: str | None = None):
+    """Our centroids of one image: ``(xy_px [K, 2] 0-based, flux [K])``, brightest first; ``method``:
+    ``fast`` or ``sep`` (default ``ours.extraction.method``)."""
     from mvdt_jax.image import extract_centroids
 
     ex = cfg["ours"]["extraction"]
@@ -77,6 +80,7 @@ def extract_ours(image, cfg: dict):
         threshold_sigma=float(ex["threshold_sigma"]),
         min_area_px=int(ex["min_area_px"]),
         max_sources=int(ex["max_sources"]),
+        method=method or ex["method"],
     )
     return np.asarray(c.xy_px, np.float64).reshape(-1, 2), np.asarray(c.flux, np.float64)
 
@@ -85,6 +89,7 @@ OURS_VARIANTS = {  # solver id -> what the variant changes in our path
     "mvdt-jax": {},
     "mvdt-jax-nofov": {"fov_known": False},  # the FOV not given: searched (the CLI without --fov)
     "mvdt-jax-nobright": {"use_brightness": False},  # the chance test on the geometry alone
+    "mvdt-jax-sep": {},  # the same solver on sep's centroids (run_camera extracts them)
 }
 
 
@@ -309,12 +314,18 @@ def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tu
     for img in images:
         (xy, flux), ms = _timed(lambda img=img: extract_ours(img, cfg), reps)
         ours_in.append((xy, flux, ms))
+    sep_in = []
+    if run.get("mvdt-jax-sep"):
+        for img in images:
+            (xy, flux), ms = _timed(lambda img=img: extract_ours(img, cfg, "sep"), reps)
+            sep_in.append((xy, flux, ms))
     for key, variant in OURS_VARIANTS.items():
         if not run.get(key):
             continue
+        inputs = sep_in if key == "mvdt-jax-sep" else ours_in
         try:
             recs, info = solve_ours(
-                [(xy, fl, r["frame"]) for (xy, fl, _), r in zip(ours_in, rows, strict=True)],
+                [(xy, fl, r["frame"]) for (xy, fl, _), r in zip(inputs, rows, strict=True)],
                 camera,
                 cfg,
                 repeats=reps if key == "mvdt-jax" else 0,  # the variants' labels; the times are ours'
@@ -322,7 +333,7 @@ def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tu
             )
             if key == "mvdt-jax":
                 cam_info["ours"] = info
-            for rec, (_, _, ems), row in zip(recs, ours_in, rows, strict=True):
+            for rec, (_, _, ems), row in zip(recs, inputs, rows, strict=True):
                 rec["extract_ms"] = ems
                 rec["total_ms"] = None if rec["solve_ms"] is None else ems + rec["solve_ms"]
                 row["solvers"][key] = rec
@@ -478,9 +489,10 @@ def run_real_frames(cfg: dict, avail: dict | None = None) -> dict:
         raise RealFramesError(str(exc)) from None
     if not found:
         raise RealFramesError(f"no image files under {data_dir}/*/")
-    from mvdt_jax import compile_cache
+    from mvdt_jax import compile_cache, host_memory
 
     compile_cache.enable(compile_cache.resolve(cfg.get("compilation_cache")))
+    host_memory.keep_freed_memory()  # as the CLI: the fast extractor's temporaries reused between calls
     out_dir = Path(cfg["out_dir"])
     out_dir = out_dir if out_dir.is_absolute() else ROOT / out_dir
     out_dir.mkdir(parents=True, exist_ok=True)

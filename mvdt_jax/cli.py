@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, compile_cache
+from . import __version__, compile_cache, host_memory
 from .frames import (
     DEFAULT_FOV_RANGE_DEG,
     Frame,
@@ -158,7 +158,7 @@ def _load(path, args) -> Loaded:
         img = read_image(path)
         t0 = time.perf_counter()
         cen = extract_centroids(img, threshold_sigma=args.threshold_sigma, min_area_px=args.min_area_px,
-                                max_sources=args.max_sources)
+                                max_sources=args.max_sources, method=args.extractor)
         dt = time.perf_counter() - t0
         ids = np.array([str(i + 1) for i in range(len(cen.flux))])
         frame = Frame(ids, cen.xy_px, cen.flux, str(path))
@@ -545,6 +545,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "background sigma (default 5)")
     i.add_argument("--min-area-px", type=int, default=5, help="images: minimum source area (default 5 px)")
     i.add_argument("--max-sources", type=int, default=60, help="images: keep the brightest K (default 60)")
+    i.add_argument("--extractor", default="fast", choices=["fast", "sep"],
+                   help="images: fast (one compiled program per image size, the default) or sep (the "
+                        "reference it is checked against)")
     i.add_argument("--out", default=None, help="write the table to this CSV file (default: stdout)")
     i.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     i.add_argument("--wcs", default=None, help="write a FITS TAN WCS of the solved frame (several "
@@ -572,6 +575,7 @@ def main(argv=None) -> int:
     """Entry point; returns the exit status (0 ok, 2 bad input / option / output)."""
     args = build_parser().parse_args(argv)
     compile_cache.enable(None if args.no_cache else compilation_cache_dir())
+    host_memory.keep_freed_memory()  # the image extractor's temporaries reused between calls
     try:
         if args.command == "demo":
             return _demo(args)
