@@ -51,7 +51,8 @@ def test_distorted_frame_refined():
     # wrong one put right
     # every ray points at its star to within the centroid noise (0.1 px): |r x c| is the angle apart
     ray = rays[0] / np.linalg.norm(rays[0], axis=1, keepdims=True)
-    apart_px = np.linalg.norm(np.cross(ray, cat.unit_vectors), axis=1) * 206264.806 / float(att.plate_scale_arcsec[0])
+    apart_px = (np.linalg.norm(np.cross(ray, cat.unit_vectors), axis=1) * 206264.806
+                / float(att.plate_scale_arcsec[0]))
     assert apart_px.max() < 0.6, apart_px.max()
 
 
