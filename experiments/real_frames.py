@@ -94,7 +94,7 @@ OURS_VARIANTS = {  # solver id -> what the variant changes in our path
 
 
 def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0, *, fov_known: bool = True,
-               use_brightness: bool = True) -> tuple[list[dict], dict]:
+               use_brightness: bool = True, retry_budget_s: float | None = None) -> tuple[list[dict], dict]:
     """Our solver on frames of one camera: the solutions of one :class:`mvdt_jax.Solver` call for all of
     them (as the CLI solves the files of one camera), then each frame timed alone (one frame per call, as
     a tracker calls it).
@@ -103,7 +103,8 @@ def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0, *, fov_known: 
     ``height_px``; ``cfg["ours"]``: catalog, mag_limit (``auto``: the Solver's depth rule and retries),
     mode, parity. ``repeats > 0``: every frame solved that many times more after the batch (which
     compiles) and ``solve_ms`` is their median. ``fov_known=False``: the camera without its FOV (the
-    Solver searches it); ``use_brightness``: the Solver's option of that name.
+    Solver searches it); ``use_brightness``, ``retry_budget_s``: the Solver's options of those names
+    (``None``: its default).
     Returns one record per frame (:func:`experiments.real_frames_scoring.solver_record`, with the
     library's own solution under ``_solution`` for the overlay) and ``{"mag_limit", "first_call_s",
     "n_catalog_stars"}``."""
@@ -125,7 +126,8 @@ def solve_ours(frames, camera: dict, cfg: dict, repeats: int = 0, *, fov_known: 
     counts = [len(f.xy_px) for f in fr] or [1]
     cap = max(16, 1 << (max(max(counts), 1) - 1).bit_length())
     solver = Solver(cam, catalog=o["catalog"], mag_limit=None if o["mag_limit"] == "auto" else o["mag_limit"],
-                    mode=o["mode"], capacity=cap, use_brightness=use_brightness)
+                    mode=o["mode"], capacity=cap, use_brightness=use_brightness,
+                    **({} if retry_budget_s is None else {"retry_budget_s": float(retry_budget_s)}))
     t0 = time.perf_counter()
     sols = solver.solve_many(fr)  # the first call compiles
     first_s = time.perf_counter() - t0
@@ -207,7 +209,7 @@ def false_positives(camera: dict, counts, cfg: dict, frames) -> dict:
     for name, fr in (("random_point_sets", rand), ("mirrored_frames", mirrored)):
         if not fr:
             continue
-        recs, _ = solve_ours(fr, camera, cfg)
+        recs, _ = solve_ours(fr, camera, cfg, retry_budget_s=cfg["checks_retry_budget_s"])
         hits = [(f[2], r["message"]) for f, r in zip(fr, recs, strict=True) if r["status"] == "solved"]
         lo, hi = wilson_interval(len(hits), len(fr))
         out[name] = {"n": len(fr), "accepted": len(hits), "rate_hi": float(hi), "accepted_sets": hits}
@@ -219,7 +221,8 @@ def fov_robustness(camera: dict, frames, base: list[dict], cfg: dict) -> dict:
     labelled) and identified; with a factor of ``wrong_fovs`` identified at all (it should not be)."""
     out = {}
     for err in cfg["fov_errors"]:
-        recs, _ = solve_ours(frames, {**camera, "fov_deg": camera["fov_deg"] * (1 + float(err))}, cfg)
+        recs, _ = solve_ours(frames, {**camera, "fov_deg": camera["fov_deg"] * (1 + float(err))}, cfg,
+                             retry_budget_s=cfg["checks_retry_budget_s"])
         same = []  # True: identified, no label changed; False: lost or changed; None: neither identified
         for r, b in zip(recs, base, strict=True):
             if r["status"] != "solved" or b["status"] != "solved":
@@ -229,7 +232,8 @@ def fov_robustness(camera: dict, frames, base: list[dict], cfg: dict) -> dict:
             same.append(bool(np.all((a == c) | (a < 0) | (c < 0))))
         out[f"{float(err):+.0%}"] = same
     for factor in cfg["wrong_fovs"]:
-        recs, _ = solve_ours(frames, {**camera, "fov_deg": camera["fov_deg"] * float(factor)}, cfg)
+        recs, _ = solve_ours(frames, {**camera, "fov_deg": camera["fov_deg"] * float(factor)}, cfg,
+                             retry_budget_s=cfg["checks_retry_budget_s"])
         out[f"x{float(factor):g}"] = [r["status"] == "solved" for r in recs]
     return out
 
@@ -489,6 +493,8 @@ def run_real_frames(cfg: dict, avail: dict | None = None) -> dict:
         raise RealFramesError(str(exc)) from None
     if not found:
         raise RealFramesError(f"no image files under {data_dir}/*/")
+    import jax
+
     from mvdt_jax import compile_cache, host_memory
 
     compile_cache.enable(compile_cache.resolve(cfg.get("compilation_cache")))
@@ -515,6 +521,10 @@ def run_real_frames(cfg: dict, avail: dict | None = None) -> dict:
         r, c = run_camera(group, cfg, status, peers, out_dir)
         rows += r
         cams.append(c)
+        # every compiled kernel holds memory mappings: all cameras' kernels in one process passed Linux's
+        # 65,530 per process (vm.max_map_count; "LLVM compilation error: Cannot allocate memory", as in
+        # experiments/grid.py). The next camera has other sizes and databases: it compiles its own.
+        jax.clear_caches()
     env = environment()
     doc = {
         "experiment": "real_frames",

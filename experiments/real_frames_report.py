@@ -302,8 +302,11 @@ def _checks_section(rows, cams, cfg) -> list[str]:
         "## Our cheap checks",
         "",
         "False positives: random point sets (as many points as the camera's frames) and the frames "
-        "mirrored, solved exactly as the real frames; each one identified is a false positive. FOV: "
-        "the camera's FOV off by "
+        "mirrored, solved as the real frames (the same Solver and depth rule"
+        + ("" if float(cfg.get("checks_retry_budget_s", 60)) > 0 else
+           "; at the camera's first depth, without the retries at other depths: "
+           "`checks_retry_budget_s` = 0")
+        + "); each one identified is a false positive. FOV: the camera's FOV off by "
         + ", ".join(f"{100 * float(e):+g} %" for e in cfg["fov_errors"])
         + " (identified with the same labels?) and multiplied by "
         + ", ".join(f"{float(x):g}" for x in cfg["wrong_fovs"])
