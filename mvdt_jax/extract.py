@@ -74,6 +74,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from .centroids import REJECT_REASONS, Centroids
 from .extract_frame import (  # noqa: F401 (the stages, public here)
     background_mesh,
     filter_frame,
@@ -95,7 +96,6 @@ from .extract_peaks import (  # noqa: F401
     refine,
     windowed_centroid,
 )
-from .image import REJECT_REASONS, Centroids
 
 _SAMPLES_PER_BLOCK_SIDE = 16  # background and noise: the median of 16 x 16 filtered pixels per block
 _MAX_BATCH = 8  # larger batches run in chunks of 8 images (vmapped, memory grows with the chunk)

@@ -27,9 +27,10 @@ import math
 import os
 import warnings
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
+
+from .centroids import REJECT_REASONS, Centroids  # noqa: F401 (public here too: mj.Centroids)
 
 MAX_PIXELS = 100_000_000  # larger frames are refused before decoding (memory: 4 bytes per pixel)
 FITS_SUFFIXES = (".fits", ".fit", ".fts")
@@ -38,12 +39,6 @@ LUMA_RGB = (0.299, 0.587, 0.114)  # ITU-R BT.601 weights, as Pillow's convert("L
 # the first bytes of each format: a file that does not start so is another kind, not a damaged one
 MAGIC = {".png": b"\x89PNG\r\n\x1a\n", ".jpg": b"\xff\xd8\xff", ".jpeg": b"\xff\xd8\xff", ".gif": b"GIF8",
          ".bmp": b"BM"}
-# the sep path uses the first five; the fast path (mvdt_jax.extract) also rejects peaks that do not stand
-# out from their surroundings (a slope, a lit object, foliage: "clutter"), bumps merged into a brighter
-# neighbour, and counts the peaks beyond its static capacity, which it never measured
-REJECT_REASONS = ("faint", "hot_pixel", "saturated", "edge", "beyond_max_sources", "clutter", "blended",
-                  "beyond_capacity")
-
 # sep's default 3x3 detection filter; normalised so that a filtered frame keeps the data's units
 _KERNEL = np.outer([1.0, 2.0, 1.0], [1.0, 2.0, 1.0]).astype(np.float32) / 16.0
 _KERNEL_NOISE_GAIN = float(np.sqrt(np.sum(_KERNEL.astype(np.float64) ** 2)))  # filtered sigma / pixel sigma
@@ -198,25 +193,6 @@ def read_image(path) -> np.ndarray:
 
 def _known_raster(suffix: str) -> bool:
     return suffix in (".png", ".jpg", ".jpeg", ".bmp", ".gif", ".webp", ".pgm", ".ppm", ".pnm", ".jp2")
-
-
-class Centroids(NamedTuple):
-    """Stars found in one frame, brightest (largest ``flux``) first; K = ``len(flux)``.
-
-    Pixel coordinates are 0-based pixel centres (the centre of the top-left pixel is ``(0, 0)``).
-    """
-
-    xy_px: np.ndarray  # [K, 2] float64: (x = column, y = row), windowed centroid
-    flux: np.ndarray  # [K] float64: background-subtracted sum over the detection footprint (data units)
-    peak: np.ndarray  # [K] float64: highest background-subtracted pixel (data units)
-    npix: np.ndarray  # [K] int: pixels in the detection footprint
-    flag: np.ndarray  # [K] int: sep's extraction flags (sep.OBJ_MERGED, ...); fast: mvdt_jax.extract.FLAG_*
-    width_px: int
-    height_px: int
-    background: float  # median background level (data units)
-    background_rms: float  # median noise per pixel used for the threshold (data units)
-    n_detected: int  # sources sep detected, before any rejection
-    rejected: dict  # reason (REJECT_REASONS) -> count; the kept K plus these sum to n_detected
 
 
 def _empty(width_px, height_px, background=0.0, rms=0.0, n_detected=0, rejected=None) -> Centroids:

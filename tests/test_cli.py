@@ -381,18 +381,26 @@ def test_compilation_cache_dir(monkeypatch, tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_keeps_compiled_kernels_between_runs(tmp_path):
+def test_cli_keeps_compiled_kernels_between_runs(tmp_path, monkeypatch, capsys):
     """A run writes XLA's compiled kernels to the cache folder (a second run loads them instead of
-    compiling, docs/CLI.md); ``--no-cache`` writes nothing."""
+    compiling, docs/CLI.md); ``--no-cache`` writes nothing. The ``--no-cache`` run is in-process (its
+    kernels come from the test run's cache; ``compile_cache.enable`` is recorded, not called, so this
+    process keeps that cache); the other is a fresh process with an empty cache folder."""
     import os
 
-    env = {**os.environ, "MVDT_JAX_CACHE_DIR": str(tmp_path / "cache")}
-    cmd = [sys.executable, "-m", "mvdt_jax", "identify", str(XINGTU01), "--fov", "12", "--out",
-           str(tmp_path / "o.csv")]
-    off = subprocess.run(cmd + ["--no-cache"], env=env, capture_output=True, text=True, timeout=300)
-    assert off.returncode == 0, off.stderr
-    assert not (tmp_path / "cache").exists()
-    on = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    from mvdt_jax import compile_cache
+
+    cache = tmp_path / "cache"
+    cmd = ["identify", str(XINGTU01), "--fov", "12", "--out", str(tmp_path / "o.csv")]
+    asked = []
+    monkeypatch.setenv("MVDT_JAX_CACHE_DIR", str(cache))
+    monkeypatch.setattr(compile_cache, "enable", asked.append)
+    assert cli.main(cmd + ["--no-cache"]) == 0, capsys.readouterr()[1]
+    assert asked == [None] and not cache.exists()  # neither kernels nor databases kept
+    monkeypatch.undo()
+    env = {**os.environ, "MVDT_JAX_CACHE_DIR": str(cache)}
+    on = subprocess.run([sys.executable, "-m", "mvdt_jax", *cmd], env=env, capture_output=True, text=True,
+                        timeout=300)
     assert on.returncode == 0, on.stderr
-    assert len(list((tmp_path / "cache").iterdir())) > 0
+    assert len(list(cache.iterdir())) > 0
     assert (tmp_path / "o.csv").read_text().count("\n") > 5

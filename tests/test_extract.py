@@ -9,7 +9,7 @@ import imageio.v3 as iio
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.special import erf
+from test_image import pixel_psf  # tests/ is on sys.path (pytest's rootdir-based import)
 
 from mvdt_jax import extract as ex
 from mvdt_jax.extract_peaks import WINDOW_ITERATIONS
@@ -30,16 +30,8 @@ STARS = np.array([  # (x_px, y_px, relative flux), brightest first, sub-pixel po
 
 
 def psf(xy_flux, sigma_px=1.2, shape=(H, W)):
-    """Pixel-integrated Gaussian stars (pixel centres at integers: the truth is in our convention)."""
-    h, w = shape
-    img = np.zeros(shape)
-    cols, rows = np.arange(w), np.arange(h)
-    s = sigma_px * np.sqrt(2.0)
-    for x, y, f in xy_flux:
-        px = 0.5 * (erf((cols + 0.5 - x) / s) - erf((cols - 0.5 - x) / s))
-        py = 0.5 * (erf((rows + 0.5 - y) / s) - erf((rows - 0.5 - y) / s))
-        img += f * np.outer(py, px)
-    return img
+    """Pixel-integrated Gaussian stars (test_image's, at this file's frame size)."""
+    return pixel_psf(xy_flux, sigma_px, shape)
 
 
 def frame(flux_scale=2.0e4, background=1000.0, noise=10.0, seed=0, stars=STARS, shape=(H, W)):

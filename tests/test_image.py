@@ -26,7 +26,7 @@ STARS = np.array([
 ])
 
 
-def _psf(xy_flux, sigma_px=1.2, shape=(H, W)):
+def pixel_psf(xy_flux, sigma_px=1.2, shape=(H, W)):
     """Pixel-integrated Gaussian stars (pixel centres at integers, so the truth is in our convention)."""
     h, w = shape
     img = np.zeros(shape)
@@ -43,7 +43,7 @@ def _frame(flux_scale, background, noise, seed=0, stars=STARS):
     rng = np.random.default_rng(seed)
     xyf = stars.copy()
     xyf[:, 2] *= flux_scale
-    return background + _psf(xyf) + rng.normal(0.0, noise, (H, W))
+    return background + pixel_psf(xyf) + rng.normal(0.0, noise, (H, W))
 
 
 def _match(c: Centroids, truth_xy, tol_px):
@@ -192,7 +192,7 @@ def test_empty_flat_and_saturated_frames():
 def test_small_frame_background_box_adapts():
     stars = np.array([(20.3, 15.6, 1.0), (40.7, 30.2, 0.6)])
     rng = np.random.default_rng(4)
-    frame = 100.0 + _psf(stars * [1, 1, 5e4], shape=(48, 64)) + rng.normal(0, 3.0, (48, 64))
+    frame = 100.0 + pixel_psf(stars * [1, 1, 5e4], shape=(48, 64)) + rng.normal(0, 3.0, (48, 64))
     c = extract_centroids(frame)
     d, idx = _match(c, stars[:, :2], 0.1)
     assert len(c.flux) == 2 and d.max() < 0.1 and list(idx) == [0, 1]

@@ -70,7 +70,9 @@ def test_wheel_installs_and_runs_outside_the_repository(tmp_path):
     work = tmp_path / "elsewhere"
     work.mkdir()
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "MVDT_JAX_CACHE_DIR")}
-    env["MVDT_JAX_CACHE_DIR"] = str(tmp_path / "cache")
+    # the test run's compilation cache (conftest.py): what the suite compiled, the wheel's copy loads
+    # (XLA's cache keys are the programs, not the files they came from)
+    env["MVDT_JAX_CACHE_DIR"] = os.environ.get("MVDT_JAX_TEST_XLA_CACHE", str(tmp_path / "cache"))
     for name in ("hydra", "pandas", "matplotlib"):
         found = _run(python, f"import importlib.util as u; print(u.find_spec({name!r}))", work, env)
         assert found.strip() == "None", name
