@@ -176,6 +176,24 @@ def test_cli_version_and_output_checked_first(tmp_path, capsys, star_images):
     rc = cli.main(["identify", path, "--fov", "12", "--save-centroids", str(tmp_path / "c.csv"), "--catalog",
                    "contest2019", "--json"])
     assert rc == 0
+    fast = json.loads(capsys.readouterr()[0])
+    # --extractor sep: the reference extractor finds the same stars, and the frame is identified the same
+    assert cli.main(["identify", path, "--fov", "12", "--catalog", "contest2019", "--extractor", "sep",
+                     "--json"]) == 0
+    ref = json.loads(capsys.readouterr()[0])
+    assert fast["identified"] and ref["identified"]
+    xy_fast = np.array([[s["x_px"], s["y_px"]] for s in fast["stars"]])
+    xy_ref = np.array([[s["x_px"], s["y_px"]] for s in ref["stars"]])
+    dist = np.hypot(*(xy_ref[:, None] - xy_fast[None]).transpose(2, 0, 1))
+    d, j = dist.min(axis=1), dist.argmin(axis=1)
+    # the same positions where both found a star (most of sep's: fast merges a bump on a brighter star's
+    # wing that sep deblends, and its threshold is on the filtered frame's own noise)
+    assert np.median(d) < 0.1 and (d < 0.5).mean() >= 2 / 3
+    lab_fast = np.array([s["star_id"] for s in fast["stars"]])
+    lab_ref = np.array([s["star_id"] for s in ref["stars"]])
+    both = (d < 0.5) & (lab_ref >= 0) & (lab_fast[j] >= 0)
+    same = lab_ref[both] == lab_fast[j[both]]
+    assert len(same) >= 5 and all(same)
 
 
 # ------------------------------------------------------------------------------- the library's pipeline
