@@ -55,6 +55,16 @@ jax.config.update("jax_compilation_cache_dir", os.environ[_CACHE])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_kernels():
+    """After each test file, the compiled kernels are dropped from memory (the persistent cache above
+    still has them): every kernel holds memory mappings, and one worker running most of the suite's
+    files passed Linux's 65,530 per process (vm.max_map_count), where XLA fails ("Cannot allocate
+    memory") or crashes serialising an executable for the cache."""
+    yield
+    jax.clear_caches()
+
+
 @pytest.fixture(scope="session")
 def contest():
     return mj.load_catalog("contest2019")

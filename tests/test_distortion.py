@@ -133,6 +133,7 @@ def test_camera_sim_frames_with_k1():
     assert np.all(np.asarray(att.rms_arcsec)[good] < 0.5 * np.asarray(plain.rms_arcsec)[good])
 
 
+@pytest.mark.slow
 def test_zero_distortion_gives_the_plain_fit():
     xy, v, _, _ = frame(noise=0.2, seed=7)
     xy, v, w = pad(xy, v)
@@ -202,6 +203,7 @@ def test_degenerate_inputs_are_finite_and_not_ok():
         fit_attitude_distorted(z, np.zeros((20, 3)), np.zeros(20), W, C)
 
 
+@pytest.mark.slow
 def test_batched_equals_one_map_in_user_jit_vmap():
     maps = [pad(*frame(0.03, -0.005, noise=0.2, seed=s)[:2]) for s in range(3)]
     xy, v, w = (np.stack([m[i] for m in maps]) for i in range(3))

@@ -72,8 +72,11 @@ def test_cli_images_many_files_wcs_centroids(tmp_path, capsys, star_images):
     bad = tmp_path / "broken.png"
     bad.write_bytes(b"\x89PNG\r\n\x1a\n not an image")
     out_csv, wcs_dir, cen_dir = tmp_path / "ids.csv", tmp_path / "wcs", tmp_path / "cen"
+    # sep: the first frame holds a tight group of six stars (within 8 px) that the fast extractor rejects
+    # as clutter (docs/FRAMES.md section 1); this test is about many files and their outputs
     rc = cli.main(["identify", *paths, str(bad), "--catalog", "contest2019", "--fov", "12", "--out",
-                   str(out_csv), "--wcs", str(wcs_dir), "--save-centroids", str(cen_dir)])
+                   str(out_csv), "--wcs", str(wcs_dir), "--save-centroids", str(cen_dir),
+                   "--extractor", "sep"])
     out, err = capsys.readouterr()
     assert rc == 2  # the broken file: one error line, the others identified
     errors = [ln for ln in err.splitlines() if ln.startswith("error:")]
@@ -117,6 +120,24 @@ def test_cli_image_plot_blank_and_mirrored_images(tmp_path, capsys, star_images)
     res = json.loads(capsys.readouterr()[0])
     assert res["identified"] and res["extraction"]["n_kept"] == res["n_points"]
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    fast = res
+    # --extractor sep: the reference extractor finds the same stars, and the frame is identified the same
+    assert cli.main(["identify", str(path), "--fov", "12", "--catalog", "contest2019", "--extractor", "sep",
+                     "--json"]) == 0
+    ref = json.loads(capsys.readouterr()[0])
+    assert fast["identified"] and ref["identified"]
+    xy_fast = np.array([[s["x_px"], s["y_px"]] for s in fast["stars"]])
+    xy_ref = np.array([[s["x_px"], s["y_px"]] for s in ref["stars"]])
+    dist = np.hypot(*(xy_ref[:, None] - xy_fast[None]).transpose(2, 0, 1))
+    d, j = dist.min(axis=1), dist.argmin(axis=1)
+    # the same positions where both found a star: most of sep's (this frame's tight group of six stars
+    # is clutter to the fast extractor, docs/FRAMES.md section 1)
+    assert np.median(d) < 0.1 and (d < 0.5).mean() >= 2 / 3
+    lab_fast = np.array([s["star_id"] for s in fast["stars"]])
+    lab_ref = np.array([s["star_id"] for s in ref["stars"]])
+    both = (d < 0.5) & (lab_ref >= 0) & (lab_fast[j] >= 0)
+    same = lab_ref[both] == lab_fast[j[both]]
+    assert len(same) >= 5 and all(same)
     blank = tmp_path / "blank.tiff"
     tifffile.imwrite(blank, np.full((H_PX, W_PX), 300, np.uint16))
     assert cli.main(["identify", str(blank), "--catalog", "contest2019", "--fov", "12"]) == 0
@@ -176,24 +197,6 @@ def test_cli_version_and_output_checked_first(tmp_path, capsys, star_images):
     rc = cli.main(["identify", path, "--fov", "12", "--save-centroids", str(tmp_path / "c.csv"), "--catalog",
                    "contest2019", "--json"])
     assert rc == 0
-    fast = json.loads(capsys.readouterr()[0])
-    # --extractor sep: the reference extractor finds the same stars, and the frame is identified the same
-    assert cli.main(["identify", path, "--fov", "12", "--catalog", "contest2019", "--extractor", "sep",
-                     "--json"]) == 0
-    ref = json.loads(capsys.readouterr()[0])
-    assert fast["identified"] and ref["identified"]
-    xy_fast = np.array([[s["x_px"], s["y_px"]] for s in fast["stars"]])
-    xy_ref = np.array([[s["x_px"], s["y_px"]] for s in ref["stars"]])
-    dist = np.hypot(*(xy_ref[:, None] - xy_fast[None]).transpose(2, 0, 1))
-    d, j = dist.min(axis=1), dist.argmin(axis=1)
-    # the same positions where both found a star (most of sep's: fast merges a bump on a brighter star's
-    # wing that sep deblends, and its threshold is on the filtered frame's own noise)
-    assert np.median(d) < 0.1 and (d < 0.5).mean() >= 2 / 3
-    lab_fast = np.array([s["star_id"] for s in fast["stars"]])
-    lab_ref = np.array([s["star_id"] for s in ref["stars"]])
-    both = (d < 0.5) & (lab_ref >= 0) & (lab_fast[j] >= 0)
-    same = lab_ref[both] == lab_fast[j[both]]
-    assert len(same) >= 5 and all(same)
 
 
 # ------------------------------------------------------------------------------- the library's pipeline
