@@ -19,10 +19,10 @@ each frame size); the extractors take turns image by image, so that a load chang
 hits them alike. Per frame: the number of centroids; against astrometry.net's ``.corr`` matched field
 positions (FITS 1-based, converted): the share found within ``--match-px`` and the median distance
 and signed offset; the solve of each extractor's centroids through today's pipeline
-(:func:`mvdt_jax.solve.solve_frames`, one frame per call, ``Camera(fov, W, H)``, catalog hipparcos,
-automatic depth), the FOV from the frame's ``.wcs`` (astropy, SIP included: the angle between the
-middles of the left and right columns) or ``--fov FOLDER=DEG`` (default ``esa_tetra3=11.4``, from
-ORIGIN.md: no ``.wcs`` comes with those frames).
+(:class:`mvdt_jax.Solver`, one frame per call, ``Camera(width_px=W, height_px=H, fov_deg=fov)``,
+catalog hipparcos, automatic depth), the FOV from the frame's ``.wcs`` (astropy, SIP included: the
+angle between the middles of the left and right columns) or ``--fov FOLDER=DEG`` (default
+``esa_tetra3=11.4``, from ORIGIN.md: no ``.wcs`` comes with those frames).
 """
 
 from __future__ import annotations
@@ -166,8 +166,9 @@ def time_all(frames: list, singles: dict, repeats: int, max_sources: int) -> dic
 
 
 def solve_all(frames: list, outputs: list, names: list) -> dict:
-    """``[frame][name]`` -> (identified, n_identified, n_points) through solve_frames, one frame per call."""
-    from mvdt_jax.solve import Camera, Frame, solve_frames
+    """``[frame][name]`` -> (identified, n_identified, n_points) through :class:`mvdt_jax.Solver`, one
+    frame per call."""
+    from mvdt_jax import Camera, Solver
 
     res = [{} for _ in frames]
     for f, out, r in zip(frames, outputs, res, strict=True):
@@ -183,7 +184,8 @@ def solve_all(frames: list, outputs: list, names: list) -> dict:
                 continue
             ids = np.array([str(i + 1) for i in range(len(xy))])
             flux = np.where(np.isfinite(flux) & (flux > 0), flux, 1e-6)
-            s = solve_frames([Frame(ids, xy, flux, str(f["path"]))], Camera(float(f["fov"]), w, h))[0].summary
+            solver = Solver(Camera(width_px=w, height_px=h, fov_deg=float(f["fov"])))
+            s = solver.solve(xy, point_ids=ids, flux=flux).summary
             r[name] = (bool(s["identified"]), int(s["n_identified"]), len(xy))
     return res
 
@@ -245,7 +247,7 @@ def write_report(path: Path, command: str, commit: str, frames: list, timing: di
                          f"{np.median(off[:, 0]):+.3f}, {np.median(off[:, 1]):+.3f}")
         lines.append(f"| {cam} | " + " | ".join(cells) + " |")
     if solves is not None:
-        lines += ["", "## Solved through today's pipeline (solve_frames, hipparcos, automatic depth)", "",
+        lines += ["", "## Solved through today's pipeline (mj.Solver, hipparcos, automatic depth)", "",
                   "identified: yes/no (labelled points / points).", "",
                   "| frame | FOV (deg) | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
         total = dict.fromkeys(names, 0)
