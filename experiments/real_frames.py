@@ -89,7 +89,7 @@ OURS_VARIANTS = {  # solver id -> what the variant changes in our path
     "mvdt-jax": {},
     "mvdt-jax-nofov": {"fov_known": False},  # the FOV not given: searched (the CLI without --fov)
     "mvdt-jax-nobright": {"use_brightness": False},  # the chance test on the geometry alone
-    "mvdt-jax-sep": {},  # the same solver on sep's centroids (run_camera extracts them)
+    "mvdt-jax-sep": {"method": "sep"},  # the same solver on sep's centroids
 }
 
 
@@ -279,7 +279,7 @@ def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tu
     reps = int(cfg["repeats"])
     w, h, fov = group.width_px, group.height_px, group.fov_deg
     camera = {"fov_deg": fov, "width_px": w, "height_px": h}
-    rows, images, ours_in, t3_in = [], [], [], []
+    rows, images, t3_in = [], [], []
     for f in group.frames:
         row = {
             "camera": group.name,
@@ -314,19 +314,19 @@ def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tu
     }
     st.done("reading images")
 
-    # ours: extraction per image, then the solver (one call per frame)
-    for img in images:
-        (xy, flux), ms = _timed(lambda img=img: extract_ours(img, cfg), reps)
-        ours_in.append((xy, flux, ms))
-    sep_in = []
-    if run.get("mvdt-jax-sep"):
-        for img in images:
-            (xy, flux), ms = _timed(lambda img=img: extract_ours(img, cfg, "sep"), reps)
-            sep_in.append((xy, flux, ms))
+    # ours: each extraction method the variants need, once per image (xy, flux, ms); then the solver.
+    # The default method's centroids are also what the peers get as "ours".
+    default = cfg["ours"]["extraction"]["method"]
+    methods = {default} | {v.get("method", default) for k, v in OURS_VARIANTS.items() if run.get(k)}
+    extracted = {m: [(*xy_flux, ms) for xy_flux, ms in
+                     (_timed(lambda img=img, m=m: extract_ours(img, cfg, m), reps) for img in images)]
+                 for m in sorted(methods)}
+    ours_in = extracted[default]
     for key, variant in OURS_VARIANTS.items():
         if not run.get(key):
             continue
-        inputs = sep_in if key == "mvdt-jax-sep" else ours_in
+        variant = dict(variant)
+        inputs = extracted[variant.pop("method", default)]
         try:
             recs, info = solve_ours(
                 [(xy, fl, r["frame"]) for (xy, fl, _), r in zip(inputs, rows, strict=True)],

@@ -225,10 +225,10 @@ def test_real_frame_smoke(tmp_path):
     d.mkdir(parents=True)
     for suffix in (".png", ".wcs", ".corr"):
         (d / f"img0{suffix}").symlink_to(REAL / "openstartracker" / f"img0{suffix}")
+    # one random set: a batch of one frame, as the frame and its mirror (one compiled shape for all three)
     cfg = base_config(tmp_path, data_dir=str(tmp_path / "data"), folders={}, fov_errors=[], wrong_fovs=[],
                       solvers=["mvdt-jax", "tetra3rs-ours"], false_positive={"random_sets": 1, "seed": 0})
     cfg["ours"]["mag_limit"] = 7.25  # the automatic depth of this camera: no retries (each compiles)
-    # one random set: a batch of one frame, as the frame and its mirror (one compiled shape for all three)
     doc = real_frames.run_real_frames(cfg)
     (row,) = doc["frames"]
     ours = row["solvers"]["mvdt-jax"]
