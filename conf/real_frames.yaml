@@ -50,7 +50,7 @@ wrong_fovs: [1.25]   # ... and multiplied by these: each frame must come back no
 # (each FOV is a new database and compilation, about 25 s per camera on this machine: two, not four)
 checks_retry_budget_s: 0   # the checks above at the camera's first depth only: the Solver's retries
 # (0.5 mag deeper and shallower, each a new database and compilation) would cost each check up to its
-# 60 s budget per camera, about 7 min a camera; the solved frames' rows keep the retries
+# whole budget per camera; the solved frames' rows keep the retries
 figures: true
 compilation_cache: null   # off: the first-call times are of this run's own compilation
 results_dir: results
