@@ -2,7 +2,12 @@ import os
 import shutil
 import tempfile
 
-import jax
+# XLA's CPU fusion emitters (MLIR) compile the suite's large kernels in about 40 % more time than the
+# older LLVM IR emitters do, for the same HLO program; the suite is mostly compilation. Set before jax
+# starts, in the environment, so the CLI and sweep subprocesses of the tests compile the same way.
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+
+import jax  # noqa: E402
 import numpy as np
 import pytest
 
