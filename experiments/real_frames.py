@@ -318,9 +318,11 @@ def run_camera(group, cfg: dict, status: dict, peers: dict, out_dir: Path) -> tu
     # The default method's centroids are also what the peers get as "ours".
     default = cfg["ours"]["extraction"]["method"]
     methods = {default} | {v.get("method", default) for k, v in OURS_VARIANTS.items() if run.get(k)}
-    extracted = {m: [(*xy_flux, ms) for xy_flux, ms in
-                     (_timed(lambda img=img, m=m: extract_ours(img, cfg, m), reps) for img in images)]
-                 for m in sorted(methods)}
+    extracted = {m: [] for m in sorted(methods)}
+    for m, out in extracted.items():
+        for img in images:
+            (xy, flux), ms = _timed(lambda img=img, m=m: extract_ours(img, cfg, m), reps)
+            out.append((xy, flux, ms))
     ours_in = extracted[default]
     for key, variant in OURS_VARIANTS.items():
         if not run.get(key):

@@ -3,9 +3,9 @@ import shutil
 import tempfile
 
 # The suite is mostly XLA compilation, and XLA's older CPU emitters (LLVM IR) compile its kernels in
-# well under half the time its newer fusion emitters (MLIR) take, for the same HLO program: the whole
-# suite's backend compile time was 1021 s of CPU with them and 375 s without (CHANGELOG). Set before
-# jax starts, in the environment, so the CLI and sweep subprocesses of the tests compile the same way.
+# well under half the time its newer fusion emitters (MLIR) take, for the same HLO program (CHANGELOG
+# has the measurement). Set before jax starts, in the environment, so the CLI and sweep subprocesses of
+# the tests compile the same way.
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
 import jax  # noqa: E402

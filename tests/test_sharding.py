@@ -28,7 +28,8 @@ SCRIPT = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_two_devices_give_identical_labels():
-    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"  # the suite's too
+    # added to the suite's own XLA flags (conftest.py), not in their place
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
     env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
